@@ -5,16 +5,24 @@ polls its sockets with a short timeout, sees the flag, flushes and exits) and re
 through a :class:`Heartbeat`: a ``stats`` message on the status stream every
 ``heartbeat_s`` seconds with its counters. The supervisor uses those messages both as the
 liveness signal and for the status line.
+
+No orphans: a worker the supervisor started stops when the supervisor dies, even by SIGKILL
+(:func:`watch_supervisor`). Run folders (:func:`make_run_folder`) hold the supervisor's pid
+file, so that the next start removes the folder of a supervisor that could not
+(:func:`remove_stale_run_folders`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections import deque
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -50,10 +58,23 @@ class StopSignal:
         return 130 if self.signum == signal.SIGINT else 0
 
 
-def die_with_parent() -> None:
-    """Ask Linux to send SIGTERM to this process when its parent dies (no orphans).
+#: Set by the supervisor for its children: its pid (a worker without it -- started by
+#: systemd or by hand -- has no supervisor to outlive) and its run folder.
+SUPERVISOR_PID_ENV = "HULLTRACK_SUPERVISOR_PID"
+RUN_DIR_ENV = "HULLTRACK_RUN_DIR"
+#: Seconds a worker whose supervisor died may take to stop cleanly before it is ended.
+ORPHAN_GRACE_S = 10.0
+#: The file in a run folder naming the supervisor that owns it: "<pid> <start time>".
+PID_FILE = "supervisor.pid"
+#: What every run folder's name starts with (``tempfile.mkdtemp(prefix=...)``).
+RUN_PREFIX = "hulltrack-"
 
-    Used as ``preexec_fn`` of the supervisor's children; a no-op elsewhere.
+
+def die_with_parent() -> None:
+    """Ask Linux to send SIGTERM to this process when its parent dies (PR_SET_PDEATHSIG).
+
+    A no-op on other systems. Called by the worker itself (:func:`watch_supervisor`), not as
+    a ``preexec_fn``, which is unsafe in a process with threads (ZeroMQ's).
     """
     if not sys.platform.startswith("linux"):
         return
@@ -62,8 +83,101 @@ def die_with_parent() -> None:
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
+    except (OSError, AttributeError):
         pass
+
+
+def watch_supervisor(on_lost: Any, grace_s: float, role: str = "worker") -> bool:
+    """Make a worker the supervisor started stop when the supervisor dies, however it died.
+
+    Does nothing unless :data:`SUPERVISOR_PID_ENV` is set (a worker started by systemd or by
+    hand has no supervisor). Otherwise: ``PR_SET_PDEATHSIG`` = SIGTERM (the worker's normal
+    clean stop, at once), and a thread that notices when the parent is no longer the
+    supervisor -- also when it died before the ``prctl`` -- calls ``on_lost()`` and, if the
+    worker is still alive ``grace_s`` later (stuck in a long computation), ends it with
+    ``os._exit(1)``.
+
+    Returns
+    -------
+    bool
+        Whether the worker is watched.
+    """
+    expected = os.environ.get(SUPERVISOR_PID_ENV)
+    if not expected or not expected.isdigit():
+        return False
+    die_with_parent()
+    parent = int(expected)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.25)
+        log(role, f"supervisor (pid {parent}) gone: stopping", 4)
+        on_lost()
+        time.sleep(grace_s)
+        log(role, f"still running {grace_s:.0f} s after the supervisor died: exiting", 3)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="supervisor-watch", daemon=True).start()
+    return True
+
+
+def _start_time(pid: int) -> str | None:
+    """Process ``pid``'s start time (clock ticks after boot; /proc/PID/stat field 22), or
+    None when it does not run (a zombie does not run)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rfind(")") + 2:].split()  # after "pid (comm) "
+    if not fields or fields[0] == "Z":
+        return None
+    return fields[19]
+
+
+def make_run_folder() -> Path:
+    """A private run folder (IPC sockets, grabber progress) with the supervisor's pid file.
+
+    First removes the run folders of supervisors that died without cleaning up (killed with
+    SIGKILL): see :func:`remove_stale_run_folders`. Remove the folder with
+    :func:`remove_run_folder` at the end.
+    """
+    remove_stale_run_folders()
+    folder = Path(tempfile.mkdtemp(prefix=RUN_PREFIX))
+    pid = os.getpid()
+    (folder / PID_FILE).write_text(f"{pid} {_start_time(pid) or 0}\n", encoding="ascii")
+    return folder
+
+
+def remove_run_folder(folder: Path) -> None:
+    """Remove a run folder (idempotent)."""
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def remove_stale_run_folders(parent: Path | None = None) -> list[Path]:
+    """Remove the run folders whose supervisor is dead; the folders removed.
+
+    Only folders named ``hulltrack-*`` in ``parent`` (default: the temporary folder) that
+    hold a :data:`PID_FILE` are considered, and only those whose pid no longer runs, or
+    runs with another start time (the pid was reused), are removed: folders of running
+    services and anything without a pid file are left alone.
+    """
+    base = Path(parent) if parent is not None else Path(tempfile.gettempdir())
+    removed: list[Path] = []
+    try:
+        candidates = list(base.glob(f"{RUN_PREFIX}*"))
+    except OSError:
+        return removed
+    for folder in candidates:
+        try:
+            pid_text, started = (folder / PID_FILE).read_text(encoding="ascii").split()
+            pid = int(pid_text)
+        except (OSError, ValueError):
+            continue
+        running = _start_time(pid)
+        if running is None or (started != "0" and running != started):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
 
 
 def log(role: str, message: str, priority: int = 6) -> None:
@@ -167,7 +281,9 @@ class Heartbeat:
         self._send()
 
 
-__all__ = ["Heartbeat", "StopSignal", "die_with_parent", "log"]
+__all__ = ["PID_FILE", "RUN_DIR_ENV", "SUPERVISOR_PID_ENV", "Heartbeat", "StopSignal",
+           "die_with_parent", "log", "make_run_folder", "remove_run_folder",
+           "remove_stale_run_folders", "watch_supervisor"]
 
 
 class WorkerRuntime:
@@ -188,6 +304,9 @@ class WorkerRuntime:
         self.role = role
         self.name = name
         self.stop = StopSignal()
+        # Started by a supervisor: stop with it (no orphans), even if it is SIGKILLed.
+        self.supervised = watch_supervisor(lambda: self.stop._handle(signal.SIGTERM, None),
+                                           ORPHAN_GRACE_S, role)
         self.ctx: zmq.Context[Any] = zmq.Context()
         self._sockets: list[zmq.Socket[Any]] = []
         status = make_socket(self.ctx, zmq.PUSH, status_endpoint, bind=False, hwm=100)

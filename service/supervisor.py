@@ -13,8 +13,19 @@ one-line error is already on stderr) stops the service with status 2, without re
 
 Stopping: on SIGINT or SIGTERM (or the end of a replay, when the output reports ``done``)
 every worker gets SIGTERM, flushes and exits; one still alive after ``stop_timeout_s`` gets
-SIGKILL. Children also get SIGTERM from the kernel if the supervisor itself dies
-(``PR_SET_PDEATHSIG``), so no process is orphaned. Exit status 0, or 130 after SIGINT.
+SIGKILL. Exit status 0, or 130 after SIGINT.
+
+No orphans: the children know the supervisor's pid (``HULLTRACK_SUPERVISOR_PID``) and stop
+when it dies, even by SIGKILL (``PR_SET_PDEATHSIG`` plus a parent watch,
+:func:`service.lifecycle.watch_supervisor`). The run folder (``HULLTRACK_RUN_DIR``: IPC
+sockets of ``replay``, the grabbers' progress files) holds the supervisor's pid file; a run
+folder left by a killed supervisor is removed by the next start
+(:func:`service.lifecycle.make_run_folder`).
+
+Resuming: a replay grabber writes the index of every frame to its progress file just before
+sending it; restarted, it resumes each camera after that frame, so no frame reaches the
+pipeline twice; the few frames the killed process had in flight are lost and written as
+dropped (:mod:`workers.grabber.process`).
 
 A status line (per-stage frames per second, drops, latency p50/p95) is redrawn on stderr when
 it is a terminal; otherwise only log lines, one per event, journald style
@@ -36,7 +47,14 @@ import zmq
 
 from service import wire
 from service.config import ServiceConfig
-from service.lifecycle import StopSignal, die_with_parent, log
+from service.lifecycle import (
+    RUN_DIR_ENV,
+    SUPERVISOR_PID_ENV,
+    StopSignal,
+    log,
+    make_run_folder,
+    remove_run_folder,
+)
 from service.transport import make_socket
 
 #: Roles started before the grabbers, in order (downstream first: they bind the sockets).
@@ -92,11 +110,15 @@ class Supervisor:
         The file the workers read (the same config).
     status_line : bool, optional
         Redraw a status line on stderr (default: when stderr is a terminal).
+    run_dir : Path, optional
+        The run folder (from :func:`service.lifecycle.make_run_folder`, removed by its
+        maker); default: :meth:`run` makes one and removes it at the end.
     """
 
     def __init__(self, config: ServiceConfig, config_path: str | Path,
-                 status_line: bool | None = None) -> None:
+                 status_line: bool | None = None, run_dir: Path | None = None) -> None:
         self.config = config
+        self.run_dir = run_dir
         self.config_path = Path(config_path)
         self.children = worker_commands(config, config_path)
         self.status_line = sys.stderr.isatty() if status_line is None else status_line
@@ -111,7 +133,10 @@ class Supervisor:
     # -- processes ------------------------------------------------------------------------
     def _start(self, child: Child) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        child.proc = subprocess.Popen(child.argv, env=env, preexec_fn=die_with_parent)
+        env[SUPERVISOR_PID_ENV] = str(os.getpid())
+        if self.run_dir is not None:
+            env[RUN_DIR_ENV] = str(self.run_dir)
+        child.proc = subprocess.Popen(child.argv, env=env)
         child.started = child.last_beat = time.monotonic()
         child.state = "starting"
         child.restart_at = None
@@ -240,6 +265,9 @@ class Supervisor:
     # -- main -----------------------------------------------------------------------------
     def run(self) -> int:
         """Run until the replay ends, a signal arrives or a worker fails; the exit status."""
+        own_folder = self.run_dir is None
+        if own_folder:
+            self.run_dir = make_run_folder()
         self.status = make_socket(self.ctx, zmq.PULL, self.config.endpoints.status,
                                   bind=True, hwm=10000)
         self.started_ns = time.time_ns()
@@ -262,6 +290,9 @@ class Supervisor:
                 sys.stderr.write("\r\033[K")
             self.status.close(0)
             self.ctx.term()
+            if own_folder and self.run_dir is not None:
+                remove_run_folder(self.run_dir)
+                self.run_dir = None
         if self.failed is not None:
             return self.failed
         if self.stop():

@@ -391,6 +391,174 @@ def test_replay_shared_start_and_bad_input(take: Take, tmp_path: Path) -> None:
         make_source({"backend": "replay", "take": str(tmp_path / "none")}, "c0")
 
 
+def test_replay_resumes_at_a_start_index(take: Take) -> None:
+    clock = SimClock()
+    fast = ReplaySource(take, take.camera_names[0], pace="fast", start_index=7)
+    fast.open()
+    f = fast.grab(0.0)
+    assert f is not None and f.seq == 7 and read_stripes(f.image) == 7
+    fast.close()
+    # Realtime: frame i stays due at start_ns + i / fps (a resumed camera keeps the schedule).
+    paced = ReplaySource(take, take.camera_names[1], clock=clock, sleep=clock.sleep,
+                         start_ns=clock.ns - 350_000_000 + 100_000_000, start_index=7)
+    paced.open()
+    f = paced.grab(1.0)
+    assert f is not None and f.seq == 7 and clock.slept == [pytest.approx(0.1)]
+    assert paced.stats()["dropped"] == 0
+    with pytest.raises(InputError, match="cannot start at frame -1"):
+        ReplaySource(take, take.camera_names[0], start_index=-1)
+
+
+def test_sent_frames_survive_the_process_and_resume(tmp_path: Path) -> None:
+    from workers.grabber.process import SentFrames
+
+    path = tmp_path / "progress-a,b"
+    first = SentFrames(path, ["a", "b"])
+    assert not first.resumed and first.previous == {"a": -1, "b": -1}
+    first.sending("a", 4)
+    first.sending("b", 3)
+    first.sending("a", 5)
+    # No close, no flush: what a SIGKILL leaves is what the kernel has.
+    second = SentFrames(path, ["a", "b"])
+    assert second.resumed and second.previous == {"a": 5, "b": 3}
+    second.close()
+    first.close()
+    other = SentFrames(tmp_path / "progress-a,b", ["a", "b", "c"])  # another layout: fresh
+    assert not other.resumed
+    other.close()
+
+
+# -- software trigger -----------------------------------------------------------------------
+class TriggeredCamera:
+    """Counts the software triggers it receives."""
+
+    def __init__(self, camera: str, clock: SimClock) -> None:
+        self.camera = camera
+        self.clock = clock
+        self.fired_at: list[int] = []
+
+    def trigger(self) -> None:
+        self.fired_at.append(self.clock.ns)
+
+
+def test_trigger_log_matches_frames_to_triggers() -> None:
+    from workers.grabber.trigger import TriggerLog
+
+    log = TriggerLog("a", timeout_ns=100)
+    log.fired(0, 1000)
+    assert log.match(1030) == 0
+    log.fired(1, 1100)  # never answered
+    log.fired(2, 1200)
+    assert log.match(1240) == 2  # trigger 1 timed out at 1200: not mistaken for 2's frame
+    assert log.match(1250) is None  # no trigger waiting: unmatched
+    log.fired(3, 1300)
+    assert log.match(1290) is None  # arrived before trigger 3 was sent: not its frame
+    log.fired(4, 1400)  # the camera lags: two triggers wait, the oldest gets the frame
+    assert log.match(1395) == 3 and log.match(1420) == 4
+    assert log.consecutive_timeouts == 0  # reset by each frame
+    log.fired(5, 1500)
+    log.expire(1599)
+    assert log.pending == 1
+    log.expire(1600)
+    assert log.consecutive_timeouts == 1
+    assert log.stats() == {"triggers": 6, "trigger_frames": 4, "trigger_timeouts": 2,
+                           "trigger_unmatched": 2, "trigger_pending": 0}
+    with pytest.raises(ValueError, match="timeout_ns"):
+        TriggerLog("a", 0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.integers(0, 99)), min_size=1, max_size=40))
+def test_trigger_log_recovers_every_index_when_frames_come_within_a_period(
+        answers: list[tuple[bool, int]]) -> None:
+    """Triggers every 100 ns, some never answered, the rest answered within a period: every
+    frame gets its own trigger's index, every unanswered trigger is a timeout."""
+    from workers.grabber.trigger import TriggerLog
+
+    log = TriggerLog("a", timeout_ns=100)
+    events = []  # (time, order, kind, index): a trigger goes before a frame of the same time
+    for i, (answered, latency) in enumerate(answers):
+        events.append((100 * i, 0, "fire", i))
+        if answered:
+            events.append((100 * i + latency, 1, "frame", i))
+    matched = []
+    for t, _, kind, i in sorted(events):
+        if kind == "fire":
+            log.fired(i, t)
+        else:
+            matched.append((log.match(t), i))
+    log.expire(100 * len(answers) + 100)
+    assert all(got == truth for got, truth in matched)
+    assert log.timeouts == sum(not a for a, _ in answers) and log.unmatched == 0
+
+
+def test_camera_that_answers_no_trigger_fails_the_grabber_thread() -> None:
+    import queue
+    import threading
+
+    from workers.grabber.process import _CameraThread
+    from workers.grabber.trigger import TriggerLog
+
+    class Silent:
+        camera = "a"
+
+        def grab(self, timeout_s: float) -> None:
+            return None
+
+    log = TriggerLog("a", timeout_ns=1)
+    for i in range(5):
+        log.fired(i, 0)  # long ago: all five time out at the first look
+    out: queue.Queue[object] = queue.Queue(maxsize=2)
+    thread = _CameraThread(Silent(), out, True, threading.Event(), trigger_log=log,
+                           trigger_fail_after=5)
+    thread.run()  # in this thread: returns once it failed
+    assert isinstance(thread.error, RuntimeError)
+    assert "[cameras.a]: answered none of its last 5 software triggers" in str(thread.error)
+    assert out.qsize() == 1  # the end-of-stream marker for the sender
+
+
+def test_software_trigger_clock_fires_all_cameras_together() -> None:
+    from workers.grabber.trigger import SoftwareTrigger
+
+    clock = SimClock()
+    cams = [TriggeredCamera("a", clock), TriggeredCamera("b", clock)]
+    trig = SoftwareTrigger(cams, fps=10.0, clock=clock, sleep=clock.sleep)
+    start = clock.ns
+    assert [trig.fire_due() for _ in range(3)] == [0, 1, 2]
+    assert clock.slept == [pytest.approx(0.1), pytest.approx(0.1)]
+    expected = [start, start + 100_000_000, start + 200_000_000]
+    assert cams[0].fired_at == cams[1].fired_at == expected
+    assert [t for _, t in trig.logs["a"]._waiting] == expected
+    clock.ns += 450_000_000  # starved for 4.5 periods: one trigger now, no burst
+    assert trig.fire_due() == 3 and trig.late == 1
+    assert trig.fire_due() == 4 and clock.slept[-1] == pytest.approx(0.1)
+    assert trig.stats()["triggers"] == 10 and trig.stats()["trigger_late"] == 1
+    with pytest.raises(ValueError, match="fps"):
+        SoftwareTrigger(cams, fps=0.0)
+
+
+def test_software_trigger_config_needs_one_rate_per_grabber(tmp_path: Path) -> None:
+    from service.config import ServiceConfig, parse_config
+
+    def config(*cameras: dict[str, object]) -> ServiceConfig:
+        data = {"mode": "live", "cameras": [{"backend": "aravis", "device": "127.0.0.1",
+                                             "trigger": "software", **c} for c in cameras],
+                "volume": {"min": [0, 0, 0], "max": [1, 1, 1]}}
+        return parse_config(data, "x.toml", tmp_path)
+
+    with pytest.raises(InputError, match=r"x.toml: \[cameras.a\].fps: .*needs the trigger rate"):
+        config({"name": "a"})
+    with pytest.raises(InputError, match=r"\[cameras.b\].fps: 15 differs from a's 30"):
+        config({"name": "a", "fps": 30.0}, {"name": "b", "fps": 15.0})
+    with pytest.raises(InputError, match=r"\[cameras.0\].trigger_timeout_ms"):
+        config({"name": "a", "fps": 30.0, "trigger_timeout_ms": 0.0})
+    # Another grabber (endpoint), another clock; a free-run camera needs no rate.
+    ok = config({"name": "a", "fps": 30.0, "trigger_timeout_ms": 20.0},
+                {"name": "b", "fps": 15.0, "endpoint": "tcp://127.0.0.1:5570"},
+                {"name": "c", "trigger": "free-run"})
+    assert [c.trigger_timeout_ms for c in ok.cameras] == [20.0, None, None]
+
+
 # -- OpenCV ---------------------------------------------------------------------------------
 def test_opencv_source_reads_a_video_file(tmp_path: Path) -> None:
     path = tmp_path / "cam.avi"

@@ -28,32 +28,36 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Validate the config and run the supervisor."""
     import shlex
-    import shutil
     import tempfile
     from dataclasses import replace
     from pathlib import Path
 
     from service.config import complete_config, dump_config, load_config
+    from service.lifecycle import make_run_folder, remove_run_folder
     from service.supervisor import Supervisor, worker_commands
 
     config = load_config(args.config)
     path = Path(args.config)
-    folder = None
     if args.record_take is not None:
         config = complete_config(replace(config, outputs=replace(
             config.outputs, record_take=Path(args.record_take).resolve())))
-        # The workers read the config from a file: the config with the option, written
-        # where nobody else writes (every path in it is absolute).
-        folder = Path(tempfile.mkdtemp(prefix="hulltrack-serve-"))
-        path = folder / "service.toml"
-        dump_config(config, path)
+    if args.check:
+        if args.record_take is not None:
+            # The commands printed read this file, so it stays.
+            path = Path(tempfile.mkdtemp(prefix="hulltrack-check-")) / "service.toml"
+            dump_config(config, path)
+        for child in worker_commands(config, path):
+            print(shlex.join(child.argv))
+        return 0
+    # The run folder: the grabbers' progress, the config with the option; with this
+    # process's pid file (a folder left by a supervisor killed with SIGKILL is removed here).
+    folder = make_run_folder()
     try:
-        if args.check:
-            for child in worker_commands(config, path):
-                print(shlex.join(child.argv))
-            return 0
-        return Supervisor(config, path).run()
+        if args.record_take is not None:
+            # The workers read the config from a file: the config with the option, written
+            # where nobody else writes (every path in it is absolute).
+            path = folder / "service.toml"
+            dump_config(config, path)
+        return Supervisor(config, path, run_dir=folder).run()
     finally:
-        # --check keeps the file: the commands it printed read it.
-        if folder is not None and not args.check:
-            shutil.rmtree(folder, ignore_errors=True)
+        remove_run_folder(folder)

@@ -231,6 +231,10 @@ class AravisSource:
 
         try:
             self._cam = self._connect(arv)
+            # A camera left acquiring by a predecessor that crashed (SIGKILL) keeps
+            # streaming to the dead process's port: stop it first, so that the acquisition
+            # started below streams here (a no-op on an idle camera).
+            self._cam.stop_acquisition()
             # Called from Aravis's heartbeat thread when the GigE control channel is lost
             # (the camera was unplugged or rebooted): grab() then fails.
             self._device = self._cam.get_device()

@@ -23,14 +23,33 @@ drop-oldest queue, so the take has what the cameras delivered even when the pipe
 Pacing: ``replay --pace fast`` blocks on a full queue (back-pressure from the pipeline
 reaches the reading threads); live cameras and ``--pace realtime`` never block: when the
 queue is full the oldest frame is dropped and counted.
+
+Software trigger: the cameras with ``trigger = "software"`` are fired by one trigger clock
+(:class:`workers.grabber.trigger.SoftwareTrigger`) at their ``fps``, all together; a frame's
+``seq`` is the index of the trigger it answers, so the sets match by ``seq`` downstream as
+with a hardware trigger. Triggers without a frame (``trigger_timeouts``) and frames without
+a trigger (``trigger_unmatched``) are counted in the stats.
+
+Resuming after a crash (under a supervisor, which sets ``HULLTRACK_RUN_DIR``): the index of
+every frame is written to ``RUN_DIR/progress-<cameras>`` (:class:`SentFrames`) *before* the
+frame is sent, and a restarted grabber starts each replayed camera after its last written
+index. A frame is therefore never sent twice; the frames the killed process had sent but
+ZeroMQ had not delivered yet (at most a queue's depth per camera) are lost, and written to
+poses.jsonl as dropped. Live cameras count ``seq`` from their first frame again: a
+restarted grabber adds the old last index + 1, so that downstream, which releases sets in
+``seq`` order, does not take the new frames for late ones.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import math
+import os
 import queue
 import shutil
+import struct
 import threading
 import time
 from pathlib import Path
@@ -41,7 +60,7 @@ import zmq
 
 from service.config import CameraConfig, ServiceConfig
 from service.errors import InputError
-from service.lifecycle import WorkerRuntime, log
+from service.lifecycle import RUN_DIR_ENV, WorkerRuntime, log
 from service.transport import (
     RoutedSender,
     bind_monitored,
@@ -51,6 +70,10 @@ from service.transport import (
 )
 
 _EOF = object()
+
+#: A software-triggered camera that answered none of its triggers for this long fails the
+#: grabber (exit 1: the supervisor restarts it), as a camera that stopped delivering.
+TRIGGER_FAIL_S = 5.0
 
 
 def _spec(config: ServiceConfig, camera: CameraConfig) -> dict[str, Any]:
@@ -270,14 +293,77 @@ def _make_recorder(config: ServiceConfig, names: list[str], take: Any) -> TakeRe
         raise InputError(folder, f"cannot record the take: {exc.strerror or exc}") from None
 
 
+class SentFrames:
+    """The index of the last frame sent per camera, in a file that outlives the process.
+
+    One little-endian int64 per camera (-1: none yet), overwritten in place with one
+    ``pwrite`` per frame: what reached the file before a SIGKILL is kept (the page cache
+    belongs to the kernel), so a restarted grabber knows where its predecessor stopped.
+
+    Parameters
+    ----------
+    path : Path
+        The file (created; an existing one of the same cameras is the predecessor's).
+    cameras : list of str
+    """
+
+    _FORMAT = "<q"
+
+    def __init__(self, path: Path, cameras: list[str]) -> None:
+        self.path = Path(path)
+        self.cameras = list(cameras)
+        size = struct.calcsize(self._FORMAT)
+        self._size = size
+        previous = [-1] * len(self.cameras)
+        with contextlib.suppress(OSError):
+            data = self.path.read_bytes()
+            if len(data) == size * len(self.cameras):
+                previous = [struct.unpack_from(self._FORMAT, data, i * size)[0]
+                            for i in range(len(self.cameras))]
+        #: Camera -> the last index its predecessor sent (-1: none, or no predecessor).
+        self.previous = dict(zip(self.cameras, previous, strict=True))
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+        for i, last in enumerate(previous):
+            os.pwrite(self._fd, struct.pack(self._FORMAT, last), i * size)
+        self._index = {c: i for i, c in enumerate(self.cameras)}
+
+    @property
+    def resumed(self) -> bool:
+        """Whether a predecessor sent frames."""
+        return any(v >= 0 for v in self.previous.values())
+
+    def sending(self, camera: str, seq: int) -> None:
+        """Record that frame ``seq`` of ``camera`` is being sent (call before sending)."""
+        os.pwrite(self._fd, struct.pack(self._FORMAT, int(seq)),
+                  self._index[camera] * self._size)
+
+    def close(self) -> None:
+        """Close the file (it stays, for a successor)."""
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
 class _CameraThread(threading.Thread):
-    """Pulls frames from one source into the shared queue."""
+    """Pulls frames from one source into the shared queue.
+
+    ``trigger_log``: the camera is software-triggered; a frame's ``seq`` becomes the index
+    of the trigger it answers (frames that answer none are discarded, counted there).
+    ``seq_offset`` is added to every ``seq`` (a restarted live grabber).
+    ``trigger_fail_after`` consecutive unanswered triggers raise RuntimeError (the camera
+    stopped delivering: the grabber fails and is restarted).
+    """
 
     def __init__(self, source: Any, out: queue.Queue[Any], live: bool,
-                 stopping: threading.Event, recorder: TakeRecorder | None = None) -> None:
+                 stopping: threading.Event, recorder: TakeRecorder | None = None,
+                 trigger_log: Any = None, seq_offset: int = 0,
+                 trigger_fail_after: int = 1 << 62) -> None:
         super().__init__(name=f"grab-{source.camera}", daemon=True)
         self.source = source
         self.recorder = recorder
+        self.trigger_log = trigger_log
+        self.trigger_fail_after = trigger_fail_after
+        self.seq_offset = seq_offset
         self.out = out
         self.live = live
         self.stopping = stopping
@@ -310,6 +396,20 @@ class _CameraThread(threading.Thread):
                     frame = self.source.grab(0.2)
                 except EOFError:
                     break
+                if self.trigger_log is not None:
+                    if frame is None:
+                        self.trigger_log.expire(time.time_ns())
+                        missed = self.trigger_log.consecutive_timeouts
+                        if missed >= self.trigger_fail_after:
+                            raise RuntimeError(f"[cameras.{self.source.camera}]: answered "
+                                               f"none of its last {missed} software triggers")
+                        continue
+                    index = self.trigger_log.match(frame.t_ns)
+                    if index is None:
+                        continue
+                    frame = dataclasses.replace(frame, seq=index)
+                if frame is not None and self.seq_offset:
+                    frame = dataclasses.replace(frame, seq=frame.seq + self.seq_offset)
                 if frame is not None:
                     if self.recorder is not None:
                         self.recorder.put(frame, self.stopping)
@@ -339,8 +439,14 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
     stopping = threading.Event()
     threads: list[_CameraThread] = []
     recorder: TakeRecorder | None = None
+    trigger: Any = None
+    sent: SentFrames | None = None
     try:
-        push, monitor = bind_monitored(rt.ctx, zmq.ROUTER, endpoint, hwm)
+        # Live: room for whole frame sets per segmentation worker (a ROUTER's SNDHWM is per
+        # peer): hwm_live messages are half a 4-camera set, so a worker a few ms late made
+        # this socket drop single camera frames and break sets up (docs/service.md, Measured).
+        push, monitor = bind_monitored(rt.ctx, zmq.ROUTER, endpoint,
+                                       hwm * len(names) if live else hwm)
         rt._sockets.append(push)
         sender = RoutedSender(push, live, rt.stop)
         n_workers = config.segmentation_workers
@@ -360,16 +466,42 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
 
             # One validated take shared by the replayed cameras (each reads its own files).
             take = Take.open(config.take)  # type: ignore[arg-type]
-        # Replayed cameras: all frames 0 due together (one shared start), soon.
+        run_dir = os.environ.get(RUN_DIR_ENV)
+        if run_dir:
+            try:
+                sent = SentFrames(Path(run_dir) / f"progress-{','.join(names)}", names)
+            except OSError as exc:  # the run folder is gone: the service is stopping
+                log("grabber", f"no progress file in {run_dir}: {exc}", 4)
+        previous = sent.previous if sent is not None else dict.fromkeys(names, -1)
+        start_index = {n: previous[n] + 1 for n in names}
+        # A restarted live grabber: seq goes on from where the old one stopped.
+        live_offset = max(start_index.values()) if sent is not None and sent.resumed else 0
+        if sent is not None and sent.resumed:
+            log("grabber", "restarted: resuming after frame(s) " + ", ".join(
+                f"{n} {previous[n]}" for n in names))
+        # Replayed cameras: all frames due together (one shared start), soon; a resumed
+        # one from its first frame not yet sent.
         start_ns = time.time_ns() + 100_000_000
+        if take is not None:
+            start_ns -= round(min(start_index.values()) * 1e9 / float(take.fps))
         sources = []
         for n in names:
             spec = _spec(config, config.camera(n))
-            options: dict[str, Any] = ({"start_ns": start_ns, "take": take}
+            options: dict[str, Any] = ({"start_ns": start_ns, "take": take,
+                                        "start_index": start_index[n]}
                                        if spec["backend"] == "replay" else {})
             sources.append(make_source(spec, n, **options))
         for src in sources:
             src.open()
+        software = [src for src in sources if config.camera(src.camera).trigger == "software"]
+        if software:
+            from workers.grabber.trigger import SoftwareTrigger
+
+            cam = config.camera(software[0].camera)
+            assert cam.fps is not None  # checked with the config
+            timeout = cam.trigger_timeout_ms
+            trigger = SoftwareTrigger(software, cam.fps,
+                                      timeout / 1e3 if timeout is not None else None)
         recorder = _make_recorder(config, names, take)
         if live:
             # Whatever camera delivers first goes first.
@@ -379,15 +511,30 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
             # Back-pressure: one queue per camera, sent in camera order, frame by frame, so
             # the cameras stay in lockstep and every mask set completes at once.
             queues = [queue.Queue(maxsize=2) for _ in sources]
-        threads = [_CameraThread(src, q, live, stopping, recorder)
+        threads = [_CameraThread(src, q, live, stopping, recorder,
+                                 trigger.logs.get(src.camera) if trigger is not None else None,
+                                 0 if config.camera(src.camera).backend == "replay"
+                                 else live_offset,
+                                 max(5, math.ceil(TRIGGER_FAIL_S * trigger.fps))
+                                 if trigger is not None else 1 << 62)
                    for src, q in zip(sources, queues, strict=True)]
         for t in threads:
             t.start()
+        if trigger is not None:
+            trigger.start()
+            log("grabber", f"software trigger at {trigger.fps:g} fps: "
+                + ", ".join(trigger.logs))
         rt.heartbeat.beat("running")
         open_queues = list(dict.fromkeys(map(id, queues)))
         by_id = {id(q): q for q in queues}
         remaining = {id(q): queues.count(q) for q in queues}
-        last_seq = -1
+        last_seq = max(start_index.values()) - 1 if take is not None else live_offset - 1
+
+        def extra() -> dict[str, Any]:
+            out = recorder.stats() if recorder is not None else {}
+            if trigger is not None:
+                out.update(trigger.stats())
+            return out
 
         def dropped() -> int:
             at_source = sum(int(src.stats().get("dropped", 0) or 0) for src in sources)
@@ -399,10 +546,15 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
             try:
                 item = by_id[qid].get(timeout=0.1)
             except queue.Empty:
+                if trigger is not None and trigger.error is not None:
+                    raise trigger.error from None
                 rt.heartbeat.dropped = dropped()
-                rt.heartbeat.beat()
+                rt.heartbeat.beat(**extra())
                 continue
             if item is _EOF:
+                failed = [t.error for t in threads if t.error is not None]
+                if failed:
+                    raise failed[0]  # at once: the other cameras cannot make up for it
                 remaining[qid] -= 1
                 if remaining[qid] == 0:
                     open_queues.remove(qid)
@@ -416,13 +568,20 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                       "frame": int(item.seq), "grab_ns": time.time_ns()}
             if item.frame_id is not None:
                 header["camera_frame"] = int(item.frame_id)
+            if sent is not None:
+                # Before the send: a frame recorded here and lost with the process is
+                # dropped downstream; one sent but not recorded would be sent twice.
+                sent.sending(item.camera, int(item.seq))
             sender.send(owner[item.camera], f"frame/{item.camera}", header, [item.image])
             last_seq = max(last_seq, int(item.seq))
             rt.heartbeat.processed((time.perf_counter() - t0) * 1e3)
             if rt.heartbeat.count % 16 == 0:
                 rt.heartbeat.dropped = dropped()
-            rt.heartbeat.beat(**(recorder.stats() if recorder is not None else {}))
+            rt.heartbeat.beat(**extra())
         rt.heartbeat.dropped = dropped()
+        if trigger is not None:
+            _finish_triggers(trigger)
+            rt.heartbeat.beat(force=True, **extra())
         for t in threads:
             if t.error is not None:
                 raise t.error
@@ -453,12 +612,30 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                 rt.heartbeat.beat()
         return rt.stop.exit_status
     finally:
+        if trigger is not None:
+            trigger.stop()
         stopping.set()
         for t in threads:
             t.join(timeout=1.0)
         if recorder is not None:
             recorder.close()
+        if sent is not None:
+            sent.close()
         rt.close()
+
+
+def _finish_triggers(trigger: Any) -> None:
+    """Stop firing, give the triggers already sent their time to be answered, log counts."""
+    trigger.stop()
+    deadline = time.monotonic() + max(log.timeout_ns for log in trigger.logs.values()) / 1e9
+    while trigger.pending() and time.monotonic() < deadline + 0.5:
+        time.sleep(0.02)
+    if trigger.error is not None:
+        raise trigger.error
+    s = trigger.stats()
+    log("grabber", f"software trigger: {s['triggers']} triggers, {s['trigger_frames']} "
+        f"frames, {s['trigger_timeouts']} timeouts, {s['trigger_unmatched']} unmatched, "
+        f"{s['trigger_pending']} pending, {s['trigger_late']} late")
 
 
 __all__ = ["TakeRecorder", "main"]

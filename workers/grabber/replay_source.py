@@ -56,12 +56,16 @@ class ReplaySource:
     start_ns : int, optional
         When frame 0 is due (``clock`` time); default: when :meth:`open` is called. Give all
         cameras of a take the same value so that their frames are due together.
+    start_index : int, optional
+        The first frame to deliver (a restarted grabber resumes after the last frame it
+        sent); with realtime pacing frame ``start_index`` is due at ``start_ns +
+        start_index / fps``.
     """
 
     def __init__(self, take: Take, camera: str, take_camera: str | None = None,
                  pace: Pace = "realtime", clock: Callable[[], int] = time.time_ns,
-                 sleep: Callable[[float], None] = time.sleep, start_ns: int | None = None
-                 ) -> None:
+                 sleep: Callable[[float], None] = time.sleep, start_ns: int | None = None,
+                 start_index: int = 0) -> None:
         if pace not in PACES:
             raise InputError(f"[cameras.{camera}].pace",
                              f"expected one of {', '.join(PACES)}, got {pace!r}")
@@ -79,7 +83,10 @@ class ReplaySource:
         self._sleep = sleep
         self._start_ns = start_ns
         self._reader: CameraReader | None = None
-        self._next = 0  # the next frame index to deliver
+        if not 0 <= start_index:
+            raise InputError(f"[cameras.{camera}]", f"cannot start at frame {start_index}")
+        self._start_index = int(start_index)
+        self._next = self._start_index  # the next frame index to deliver
         self._completed = 0
         self._dropped = 0
 
@@ -90,8 +97,8 @@ class ReplaySource:
         # what a late consumer needs.
         self._reader = CameraReader(self._source)
         if self._start_ns is None:
-            self._start_ns = self._clock()
-        self._next = 0
+            self._start_ns = self._clock() - round(self._start_index * 1e9 / self.fps)
+        self._next = self._start_index
 
     def due_ns(self, index: int) -> int:
         """When frame ``index`` is due (``clock`` time, ns); realtime pacing only."""
@@ -148,11 +155,12 @@ class ReplaySource:
 
 def from_spec(spec: Mapping[str, Any], camera_name: str, take: Take | None = None,
               clock: Callable[[], int] = time.time_ns, sleep: Callable[[float], None] = time.sleep,
-              start_ns: int | None = None) -> ReplaySource:
+              start_ns: int | None = None, start_index: int = 0) -> ReplaySource:
     """A :class:`ReplaySource` from a ``backend = "replay"`` config table (see the module)."""
     pace = spec_field(spec, "pace", camera_name, str, "realtime")
     take_camera = spec_field(spec, "camera", camera_name, str)
     if take is None:
         path = spec_field(spec, "take", camera_name, (str, Path), required=True)
         take = Take.open(path)
-    return ReplaySource(take, camera_name, take_camera, pace, clock, sleep, start_ns)
+    return ReplaySource(take, camera_name, take_camera, pace, clock, sleep, start_ns,
+                        start_index)
