@@ -43,6 +43,9 @@ class CameraConfig:
     pixel_format: str = ""
     buffers: int = 8
     endpoint: str = ""
+    #: ``trigger = "software"``: how long after its trigger a frame may arrive (None: one
+    #: trigger period, ``1 / fps``; workers/grabber/trigger.py).
+    trigger_timeout_ms: float | None = None
     options: tuple[tuple[str, Any], ...] = ()
 
     def spec(self) -> dict[str, Any]:
@@ -92,12 +95,19 @@ class SyncConfig:
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """``[tracker]``: the settings of ``hulltrack track``."""
+    """``[tracker]``: the settings of ``hulltrack track``.
+
+    ``smoothing`` is the width of the output's centred moving average with ``replay --pace
+    fast`` (as ``track``); ``live_smoothing`` its width live (cameras, ``--pace realtime``),
+    where a width w holds every pose (w - 1) / 2 frames: 1 (off) by default, so that the
+    published pose is not 67 ms (two frames at 30 fps) late.
+    """
 
     optimizer: str = "smd"
     sampling: str = "stochastic"
     colour: bool = True
     smoothing: int = 5
+    live_smoothing: int = 1
     seed: int = 0
     init_frames: int = 60
     reinit_after: int = 5
@@ -312,6 +322,7 @@ def parse_config(data: Mapping[str, Any], source: str, base: Path,
             gain_db=c.get("gain_db", float, None), fps=c.positive("fps", float, None),
             pixel_format=c.get("pixel_format", str, ""),
             buffers=c.positive("buffers", int, 8),
+            trigger_timeout_ms=c.positive("trigger_timeout_ms", float, None),
             endpoint=_endpoint(c, "endpoint", "") if "endpoint" in c.data else "",
             options=options))
         c.done()
@@ -348,6 +359,20 @@ def parse_config(data: Mapping[str, Any], source: str, base: Path,
         if cam.endpoint and cam.endpoint != endpoints.frames and cam.endpoint in used:
             raise InputError(f"{source}: [cameras.{cam.name}].endpoint",
                              f"{cam.endpoint} is already another socket's endpoint")
+    # One trigger clock per grabber process (per frames endpoint) fires its software
+    # triggers: its cameras' fps is its rate, so they must have one, and the same one.
+    rates: dict[str, tuple[str, float]] = {}
+    for cam in cameras:
+        if cam.trigger != "software":
+            continue
+        if cam.fps is None:
+            raise InputError(f"{source}: [cameras.{cam.name}].fps",
+                             "a software-triggered camera needs the trigger rate (fps)")
+        other = rates.setdefault(cam.endpoint or endpoints.frames, (cam.name, cam.fps))
+        if other[1] != cam.fps:
+            raise InputError(f"{source}: [cameras.{cam.name}].fps",
+                             f"{cam.fps:g} differs from {other[0]}'s {other[1]:g}: the "
+                             "software-triggered cameras of one grabber share one trigger clock")
 
     s = _Fields(source, "segmentation", top.get("segmentation", dict, {}))
     workers = s.positive("workers", int, 1)
@@ -364,10 +389,13 @@ def parse_config(data: Mapping[str, Any], source: str, base: Path,
         optimizer=t.choice("optimizer", ("smd", "lm"), "smd"),
         sampling=t.choice("sampling", ("stochastic", "deterministic"), "stochastic"),
         colour=t.get("colour", bool, True), smoothing=t.positive("smoothing", int, 5),
+        live_smoothing=t.positive("live_smoothing", int, 1),
         seed=t.get("seed", int, 0), init_frames=t.positive("init_frames", int, 60),
         reinit_after=t.positive("reinit_after", int, 5))
     if tracker.smoothing % 2 == 0:
         raise t.error("smoothing", f"{tracker.smoothing} must be odd")
+    if tracker.live_smoothing % 2 == 0:
+        raise t.error("live_smoothing", f"{tracker.live_smoothing} must be odd")
     t.done()
 
     o = _Fields(source, "outputs", top.get("outputs", dict, {}))

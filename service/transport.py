@@ -191,14 +191,55 @@ def drain_newest(socket: Socket, key: Callable[[wire.Message], str],
     return kept + controls, dropped
 
 
+def drop_stale_sets(messages: list[wire.Message], reached: dict[str, int],
+                    cameras: list[str]) -> tuple[list[wire.Message], int]:
+    """Drop-oldest by whole frame sets: keep the messages of the newest ``seq`` every camera
+    has reached, and newer ones; drop older ones.
+
+    A camera has reached ``seq`` s when a message of it with ``seq >= s`` is in
+    ``messages`` or was handled before (``reached[camera]``, updated here). Dropping each
+    camera's older frames on its own (newest per camera) would break sets up: a set with
+    a camera dropped waits in the reconstructor for that camera's next frame, or goes on
+    without it, while dropping whole sets keeps the sets that go on complete.
+
+    Parameters
+    ----------
+    messages : list of wire.Message
+        Data messages with a ``camera`` header, any order.
+    reached : dict of str to int
+        Newest ``seq`` handled per camera so far; updated with the kept messages.
+    cameras : list of str
+        The cameras whose sets are kept whole (a worker's own cameras).
+
+    Returns
+    -------
+    kept : list of wire.Message
+        Oldest ``seq`` first, then in the order given.
+    dropped : int
+    """
+    newest = dict(reached)
+    for m in messages:
+        cam = str(m.header.get("camera", ""))
+        newest[cam] = max(newest.get(cam, -1), m.seq)
+    floor = min((newest.get(c, -1) for c in cameras), default=-1)
+    kept = sorted((m for m in messages if m.seq >= floor), key=lambda m: m.seq)
+    for m in kept:
+        cam = str(m.header.get("camera", ""))
+        reached[cam] = max(reached.get(cam, -1), m.seq)
+    return kept, len(messages) - len(kept)
+
+
 def receive_batch(socket: Socket, heartbeat: Any, live: bool, source: str,
-                  timeout_ms: int = 100) -> list[wire.Message] | None:
+                  timeout_ms: int = 100, sets: tuple[dict[str, int], list[str]] | None = None
+                  ) -> list[wire.Message] | None:
     """The next messages of a worker's input, or ``None`` after ``timeout_ms`` of silence.
 
     Live (drop-oldest) inputs are drained to the newest message per topic, the skipped
-    ones counted on ``heartbeat.dropped``; otherwise one message at a time (back-pressure
-    keeps everything). A quiet poll still beats the heartbeat, so an idle worker stays
-    alive for the supervisor.
+    ones counted on ``heartbeat.dropped``; with ``sets = (reached, cameras)`` (a
+    segmentation worker's frames) to the newest whole frame sets instead
+    (:func:`drop_stale_sets`). Otherwise one message at a time (back-pressure keeps
+    everything). A quiet poll still beats the heartbeat, so an idle worker stays alive for
+    the supervisor.
     """
     if not socket.poll(timeout_ms):
         heartbeat.beat()
@@ -206,7 +247,13 @@ def receive_batch(socket: Socket, heartbeat: Any, live: bool, source: str,
     first = wire.recv(socket, 0, source)
     if not live:
         return [first]
-    batch, dropped = drain_newest(socket, lambda m: m.topic, first, source)
+    if sets is None:
+        batch, dropped = drain_newest(socket, lambda m: m.topic, first, source)
+    else:
+        everything, _ = drain_newest(socket, lambda m: f"{m.topic}#{m.seq}", first, source)
+        data = [m for m in everything if m.topic != "control"]
+        batch, dropped = drop_stale_sets(data, sets[0], sets[1])
+        batch += [m for m in everything if m.topic == "control"]
     heartbeat.dropped += dropped
     return batch
 
@@ -259,4 +306,4 @@ def wait_for_peers(socket: Socket, monitor: Socket, n_peers: int, timeout_s: flo
 
 
 __all__ = ["RoutedSender", "Sender", "Socket", "bind_monitored", "camera_worker",
-           "drain_newest", "make_socket", "wait_for_peers", "worker_identity"]
+           "drain_newest", "drop_stale_sets", "make_socket", "wait_for_peers", "worker_identity"]

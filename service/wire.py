@@ -25,21 +25,29 @@ Message layouts
     camera's own frame id), ``grab_ns`` (when the grabber handed it to the socket).
     buffers: ``[image]``, uint8 (H, W, 3) BGR.
 ``mask/<cam>`` (segmentation -> reconstruction)
-    header: ``v, seq, t_ns, camera, frame, ms`` (``{"segment": milliseconds}``).
+    header: ``v, seq, t_ns, camera, frame, ms`` (``{"segment": milliseconds}``), ``stamps``
+    (``grab``, ``segment``: ``time.time_ns()`` when the frame left the grabber and the
+    mask the segmentation).
     buffers: ``[mask]``, uint8 (H, W) 0/1 silhouette, or ``[mask, image]`` when the
     reconstructor textures the surface (the BGR image travels on so that the
     reconstructor need not subscribe to the frames as well).
 ``hull`` (reconstruction -> tracker)
     header: ``v, seq, t_ns, frame, cameras`` (names whose masks were used), ``missing``
     (names completed without), ``voxel_size`` (metres), ``ms`` (``segment``,
-    ``reconstruct``, ``texture``).
+    ``reconstruct``, ``texture``), ``stamps`` (those of the masks, the latest of the set,
+    plus ``assembled``: the set released, and ``reconstruct``: the hull sent), ``dropped``
+    (a set passed on without a hull: no buffers).
     buffers: ``[positions]`` float32 (M, 3) surface voxel centres, world metres, Z up, or
     ``[positions, colours]`` with uint8 (M, 3) BGR colours.
 ``pose`` (tracker -> output, and output's public PUB stream)
     header: ``v, seq`` and the fields of a ``poses.jsonl`` line (DESIGN 3.3): ``frame, time,
-    t_ns, published_ns, params, joints, cost, iterations, ms`` and ``lost`` / ``dropped``.
-    On the internal stream ``published_ns`` is absent; the output stage sets it when it
-    publishes. Also ``dims``: the subject's segment lengths (for the BVH writer). No buffers.
+    t_ns, published_ns, params, joints, cost, iterations, ms`` and ``lost`` / ``dropped`` /
+    ``initialising`` (live: received while the initialisation ran, passed on untracked;
+    always with ``lost``). On the internal stream ``published_ns`` is absent; the output
+    stage sets it when it publishes. Also ``dims``: the subject's segment lengths (for the
+    BVH writer), ``missing``, ``voxel_size`` and ``stamps`` (the hull's plus ``received``:
+    the hull arrived at the tracker, and ``track``: the pose sent). No buffers internally
+    unless Rerun logs the hull (its positions and colours); none on the public stream.
 ``stats`` (every worker -> supervisor, the status stream; doubles as the heartbeat)
     header: ``v, seq`` (heartbeat counter), ``t_ns, role, name, pid, state``
     (``starting``, ``running``, ``done``), ``count`` (messages processed), ``dropped``,

@@ -45,3 +45,68 @@ def test_no_spread_pose_callback_once_frames_lost_delayed_and_flushed() -> None:
     assert out[3].voxels.shape == (0, 3) and out[2].voxels is few
     record = out[0].record(30.0, published_ns=7)
     assert record["lost"] is True and record["published_ns"] == 7 and record["cost"] is None
+
+
+def _hull(params: np.ndarray, voxel: float = 0.02) -> np.ndarray:
+    """Surface voxels of the default model's own surface at ``params`` (world metres)."""
+    from workers.tracker.model import BodyModel
+
+    model = BodyModel()
+    points = model.skin(params, np.flatnonzero(model.surface_mask))
+    cells = np.unique(np.floor(points / voxel).astype(np.int64), axis=0)
+    return ((cells + 0.5) * voxel).astype(np.float32)
+
+
+def test_background_initialisation_passes_frames_on_untracked_then_tracks() -> None:
+    from service.skeleton import spread_arms_params
+
+    settings = PipelineSettings(refine_shape=False, tracker=TrackerSettings(smoothing_width=1))
+    start = spread_arms_params((0.1, 0.2, 0.0))
+    hulls = []
+    for i in range(8):  # the subject walks 1 cm a frame along +x
+        p = start.copy()
+        p[0] += 0.01 * i
+        hulls.append(_hull(p))
+    foreground = FrameTracker(settings, 0.02)
+    first = foreground.push(0, 1, hulls[0])
+    assert not first[0].result.lost and not first[0].initialising
+
+    threads: list[str] = []
+    background = FrameTracker(settings, 0.02, background_init=True,
+                              on_init_thread=lambda: threads.append("called"))
+    out = background.push(0, 1, hulls[0])
+    out += background.push(1, 2, hulls[1])
+    out += background.push(2, 3, None)  # a dropped frame meanwhile stays dropped, not untracked
+    # Frames during the initialisation come out at once, lost and untracked.
+    assert [(f.result.frame, f.result.lost, f.initialising) for f in out] == [
+        (0, True, True), (1, True, True), (2, True, False)]
+    assert out[0].dims is None
+    for frame in range(3, 6):  # more hulls for the catch-up, until the thread is done
+        if background.wait_for_initialisation(0.0):
+            break
+        out += background.push(frame, frame, hulls[frame])
+    assert background.wait_for_initialisation(120.0)
+    assert threads == ["called"] and len(background.init_seconds) == 1
+    tracked = background.push(6, 7, hulls[6])
+    assert len(tracked) == 1 and not tracked[0].initialising and not tracked[0].result.lost
+    assert background.untracked_init == len(out) - 1
+    # The same initialisation as in the foreground (same hull, same generator state)...
+    assert foreground.initialisation is not None and background.initialisation is not None
+    np.testing.assert_array_equal(background.initialisation.params,
+                                  foreground.initialisation.params)
+    # ...and tracked from there to the subject's place on frame 6 (6 cm further along x).
+    assert abs(tracked[0].result.params[0] - foreground.initialisation.params[0] - 0.06) < 0.02
+
+
+def test_background_initialisation_reports_no_spread_pose_after_init_frames() -> None:
+    messages: list[str] = []
+    ft = FrameTracker(_settings(init_frames=2), 0.02, messages.append, background_init=True)
+    few = np.zeros((5, 3), np.float32)
+    frame = 0
+    while not messages and frame < 200:
+        ft.push(frame, frame, few)
+        ft.wait_for_initialisation(10.0)
+        frame += 1
+    assert messages == ["2 attempts from frame 0: the hull has only 5 voxels: nobody in the "
+                        "volume?"]
+    assert ft.tracker is None and ft.untracked_init == frame

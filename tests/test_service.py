@@ -30,8 +30,10 @@ from processes import alive
 from service import wire
 from service.config import ipc_endpoints, replay_config
 from service.rerun_adapter import read_rrd
-from workers.output.process import gap_records
+from service.transport import drop_stale_sets
+from workers.output.process import Recorder, gap_records
 from workers.reconstruction.process import MaskSets
+from workers.tracker.process import pipeline_settings
 
 PY = sys.executable
 
@@ -139,6 +141,66 @@ def test_mask_sets_release_in_order_and_resolve_missing_cameras() -> None:
     assert [(r.seq, r.dropped) for r in strict.release(now=6.0, final=True)] == [(1, True)]
 
 
+def test_live_mask_sets_drop_older_sets_once_a_newer_one_is_complete() -> None:
+    sets = MaskSets(["a", "b"], timeout_s=1.0, complete_missing=True, min_cameras=1,
+                    need_newer=False, skip_stale=True)
+    for seq, cam in [(0, "a"), (1, "a"), (2, "a"), (1, "b"), (2, "b")]:
+        sets.add(_mask(seq, cam), now=0.0)
+    # 0 misses b and 1 is complete but older than complete 2: both dropped at once.
+    ready = sets.release(now=0.0)
+    assert [(r.seq, r.missing, r.dropped) for r in ready] == [(0, ["b"], True), (1, [], True),
+                                                               (2, [], False)]
+    assert (sets.stale, sets.dropped, sets.completed) == (2, 2, 1)
+
+
+def _frame(seq: int, cam: str) -> wire.Message:
+    return wire.Message(f"frame/{cam}", {"seq": seq, "t_ns": seq, "camera": cam})
+
+
+def test_drop_stale_sets_drops_whole_sets_never_one_camera_alone() -> None:
+    reached: dict[str, int] = {}
+    batch = [_frame(s, c) for s, c in [(0, "a"), (0, "b"), (1, "a"), (1, "b"), (2, "a")]]
+    kept, dropped = drop_stale_sets(batch, reached, ["a", "b"])
+    # 1 is the newest set both cameras reached: 0 goes whole, 2 (only a so far) stays.
+    assert [(m.seq, m.header["camera"]) for m in kept] == [(1, "a"), (1, "b"), (2, "a")]
+    assert dropped == 2 and reached == {"a": 2, "b": 1}
+    # b's 2 arrives with a's 3: b has reached 2, so nothing is dropped.
+    kept, dropped = drop_stale_sets([_frame(2, "b"), _frame(3, "a")], reached, ["a", "b"])
+    assert [(m.seq, m.header["camera"]) for m in kept] == [(2, "b"), (3, "a")] and dropped == 0
+    # b skips ahead to 5 (its 3 and 4 lost upstream): a's older frames go.
+    kept, dropped = drop_stale_sets([_frame(4, "a"), _frame(5, "a"), _frame(5, "b")], reached,
+                                    ["a", "b"])
+    assert [m.seq for m in kept] == [5, 5] and dropped == 1
+
+
+def test_live_mode_smooths_with_live_smoothing_fast_with_smoothing(take: Path,
+                                                                  tmp_path: Path) -> None:
+    fast = replay_config(take, tmp_path, "fast")
+    live = replay_config(take, tmp_path, "realtime")
+    assert (fast.tracker.smoothing, fast.tracker.live_smoothing) == (5, 1)
+    assert pipeline_settings(fast).tracker.smoothing_width == 5
+    assert pipeline_settings(live).tracker.smoothing_width == 1
+
+
+def test_recorder_counts_untracked_frames_apart_from_lost_and_dropped(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, 30.0, bvh=False)
+    base = {"time": 0.0, "params": [0.0] * 24, "joints": {}, "cost": None, "iterations": 0}
+    rec.write({**base, "frame": 0, "t_ns": 10, "published_ns": 11_000_010, "ms": {"track": 0.1},
+               "lost": True, "initialising": True}, None)
+    rec.write({**base, "frame": 1, "t_ns": 0, "published_ns": 11_000_020, "ms": {},
+               "lost": True, "dropped": True}, None)
+    rec.write({**base, "frame": 2, "t_ns": 30, "published_ns": 50_000_030, "ms": {"track": 20.0},
+               "cost": 0.01}, None)
+    rec.write({**base, "frame": 3, "t_ns": 40, "published_ns": 40_000_040, "ms": {"track": 9.0},
+               "lost": True}, None)
+    summary = rec.summary()
+    assert (summary["untracked_init"], summary["dropped"], summary["lost"]) == (1, 1, 1)
+    # Latency of the frames the tracker had (not the untracked one published at once);
+    # stage times of the tracked frame only.
+    assert summary["latency_ms"]["max"] == 50.0 and summary["latency_ms"]["p50"] == 45.0
+    assert summary["stage_ms"] == {"track": 20.0}
+
+
 def test_gap_records_mark_frames_dropped_before_the_pipeline() -> None:
     previous = {"frame": 3, "time": 0.1, "t_ns": 5, "published_ns": 6, "params": [0.0] * 24,
                 "joints": {"pelvis": [0, 0, 1]}, "cost": 0.01, "iterations": 9, "ms": {}}
@@ -201,10 +263,19 @@ def test_killed_worker_restarts_and_sigterm_stops_everything(tmp_path: Path) -> 
     everyone = re.findall(r"\(pid (\d+)\)", log.read_text())
     assert everyone and not [p for p in everyone if alive(int(p))]
     lines = (out / "poses.jsonl").read_text().splitlines()
+    records = [json.loads(x) for x in lines]
     # A line per frame up to the stop, frames lost to the kill written as dropped.
-    assert [json.loads(x)["frame"] for x in lines] == list(range(len(lines)))
+    assert [r["frame"] for r in records] == list(range(len(lines)))
     assert (out / "poses.bvh").read_text().startswith("HIERARCHY")
-    assert json.loads((out / "stats.json").read_text())["frames"] == len(lines)
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["frames"] == len(lines)
+    # Live, the initialisation ran beside the loop: the frames it received meanwhile were
+    # written at once, lost and "initialising" (counted apart), all before the first pose.
+    untracked = [r["frame"] for r in records if r.get("initialising")]
+    first_pose = min(r["frame"] for r in records if not r.get("lost"))
+    assert untracked and max(untracked) < first_pose
+    assert all(r["lost"] and not r.get("dropped") for r in records if r.get("initialising"))
+    assert stats["untracked_init"] == len(untracked)
 
 
 def test_corrupt_message_stops_a_worker_with_a_clear_error(take: Path, tmp_path: Path) -> None:

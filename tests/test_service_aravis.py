@@ -6,17 +6,25 @@ run on a host: each one also binds the GVCP port 3956 on the broadcast address, 
 one (``-i 127.0.0.2``) fails with "Failed to start camera"; the rig therefore has one camera
 (and ``[sync].min_cameras = 1``).
 
-The camera shows a moving test pattern, not a person, so the tracker cannot find the
+The camera is software-triggered by the grabber process's trigger clock at the camera's
+``fps`` (8 per second), so every frame's ``seq`` is the index of the trigger it answers. The
+camera shows a moving test pattern, not a person, so the tracker cannot find the
 spread-arms pose: the test asserts what must hold whatever the images show. The service runs
-live for a few seconds and is stopped with SIGTERM: exit status 0, every worker gone,
-poses.jsonl with one line per frame set in increasing frame order, capture times from the
-camera, and frames that went through segmentation, reconstruction and tracking; with
-``--record-take`` the live frames come back as a take.
+live; its grabber is killed with SIGKILL once frames flow, restarted by the supervisor,
+opens the camera again (which the dead process left acquiring) and goes on from the next
+trigger index; then SIGINT: exit status 130, every worker gone, as many frames as
+triggers (none timed out, none unmatched), poses.jsonl with one line per trigger index
+from 0 in order (frames before and after the restart through segmentation and
+reconstruction: none discarded as late), capture times from the camera, and, with
+``--record-take``, the restarted grabber's frames as a take, consecutive camera frame ids.
+(A free-run case would add nothing: the same path without the trigger clock, and
+free-running past the frame-id wrap is tested at the source in tests/test_grabbers.py.)
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import re
@@ -24,7 +32,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import fake_gige
@@ -35,9 +43,13 @@ from processes import alive
 
 from service.calibration import ring_rig
 from service.take import Take
+from workers.segmentation.process import BACKGROUND_FRAMES
 
 #: The region of interest asked of the fake camera (its full frame is 512x512).
 ROI = (160, 120)
+#: Software triggers per second (the fake camera answers a trigger within 15-40 ms: it polls
+#: for it at 25 Hz; a frame must arrive within one trigger period).
+FPS = 8.0
 
 
 @pytest.fixture
@@ -48,7 +60,7 @@ def fake_camera() -> Iterator[subprocess.Popen[bytes]]:
 
 def _camera_spec() -> dict[str, object]:
     return {"backend": "aravis", "device": FAKE_ADDRESS, "pixel_format": "Mono8",
-            "width": ROI[0], "height": ROI[1], "fps": 10.0, "trigger": "free-run",
+            "width": ROI[0], "height": ROI[1], "fps": FPS, "trigger": "software",
             "exposure_us": 10000.0, "gain_db": 0.0}
 
 
@@ -60,6 +72,7 @@ def _image_size() -> tuple[int, int]:
     src.open()
     try:
         for _ in range(50):
+            src.trigger()
             frame = src.grab(0.5)
             if frame is not None:
                 h, w = frame.image.shape[:2]
@@ -126,19 +139,37 @@ def test_serve_through_the_fake_gige_camera(fake_camera: subprocess.Popen[bytes]
                                  "--record-take", str(tmp_path / "recorded")],
                                 stdout=subprocess.DEVNULL, stderr=err)
     try:
-        def segmented() -> int:
+        def segmented(after: int = -1) -> int:
             f = out / "poses.jsonl"
             lines = f.read_text().splitlines() if f.is_file() else []
-            return sum("segment" in json.loads(x).get("ms", {}) for x in lines
-                       if x.endswith("}"))
+            return sum("segment" in r.get("ms", {}) and r["frame"] > after
+                       for r in map(json.loads, (x for x in lines if x.endswith("}"))))
 
-        # The background takes 20 frames (2 s at 10 fps); then a few sets reach the output.
-        deadline = time.monotonic() + 25.0
-        while segmented() < 3 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-        assert proc.poll() is None, log_file.read_text()
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 0, log_file.read_text()
+        def wait(predicate: Callable[[], object], what: str) -> None:
+            deadline = time.monotonic() + 40.0
+            while not predicate():
+                assert proc.poll() is None, log_file.read_text()
+                assert time.monotonic() < deadline, f"no {what}: {log_file.read_text()}"
+                time.sleep(0.1)
+
+        # The background takes 20 frames (2.5 s at 8 fps); then a few sets reach the output.
+        wait(lambda: segmented() >= 3, "segmented frames")
+        # A crash of the grabber: restarted, it opens the camera again (left acquiring by the
+        # dead process) and goes on from the next trigger index, so that the reconstructor,
+        # which releases sets in seq order, takes the new frames (they are not "late").
+        grabber_pid = int(re.findall(r"started grabber \S+ \(pid (\d+)\)", log_file.read_text())[0])
+        os.kill(grabber_pid, signal.SIGKILL)
+        wait(lambda: "resuming after frame(s)" in log_file.read_text(), "restart")
+        resumed = re.search(r"resuming after frame\(s\) cam0 (\d+)", log_file.read_text())
+        assert resumed, log_file.read_text()
+        last_before = int(resumed.group(1))
+        # Enough new frames for the recorder, which starts the take again (its backgrounds
+        # are the restarted grabber's first 20 frames).
+        wait(lambda: segmented(after=last_before) >= BACKGROUND_FRAMES + 2, "frames after it")
+        # Ctrl-C: a clean stop with the interrupt's exit status (SIGTERM gives 0:
+        # tests/test_service.py).
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 130, log_file.read_text()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -158,13 +189,20 @@ def test_serve_through_the_fake_gige_camera(fake_camera: subprocess.Popen[bytes]
                     ours.append(cmdline)
     assert not ours
     assert fake_camera.poll() is None
+    assert "grabber cam0 exited with status -9; restart 1/3" in text
+    # The restarted grabber's trigger clock: every trigger answered by one frame.
+    counts = re.search(r"software trigger: (\d+) triggers, (\d+) frames, (\d+) timeouts, "
+                       r"(\d+) unmatched, (\d+) pending", text)
+    assert counts, text
+    triggers, grabbed, timeouts, unmatched, pending = map(int, counts.groups())
+    assert triggers == grabbed > 20 and (timeouts, unmatched, pending) == (0, 0, 0), text
 
     records = [json.loads(x) for x in (out / "poses.jsonl").read_text().splitlines()]
     frames = [r["frame"] for r in records]
     # Frames count from the first one grabbed (the fake camera's own ids start at 65000): a
     # line per frame from 0, not tens of thousands of "dropped" lines before the first.
     assert frames == list(range(len(frames)))
-    assert len(frames) < 1000
+    assert last_before + grabbed >= len(frames) - 1
     captured = [r for r in records if not r.get("dropped")]
     assert len(captured) >= 3
     # t_ns is the camera buffer's system timestamp: within the run, increasing with frame.
@@ -174,21 +212,31 @@ def test_serve_through_the_fake_gige_camera(fake_camera: subprocess.Popen[bytes]
     # Every stage saw these frames: segmentation and reconstruction times travel with the
     # set; the tracker wrote its line (lost: a test pattern has no person to initialise on).
     through = [r for r in captured if {"segment", "reconstruct"} <= set(r.get("ms", {}))]
-    assert len(through) >= 3
+    assert len([r for r in through if r["frame"] > last_before]) >= BACKGROUND_FRAMES + 2
+    assert [r for r in through if r["frame"] <= last_before]
     assert all(len(r["params"]) == 24 and isinstance(r["lost"], bool) for r in captured)
     stats = json.loads((out / "stats.json").read_text())
     assert stats["frames"] == len(records)
-    assert {"segment", "reconstruct"} <= set(stats["stage_ms"])
+    # (stats.json's stage_ms averages tracked frames only: none here.)
+    assert isinstance(stats["stage_ms"], dict)
 
-    # --record-take: the live frames as a take that replays (backgrounds: the first frames,
-    # which the segmentation averaged into its model).
-    from workers.segmentation.process import BACKGROUND_FRAMES
-
+    # --record-take: the live frames (here: of the restarted grabber) as a take that
+    # replays; backgrounds: its first frames.
     with Take.open(tmp_path / "recorded") as take:
-        assert take.camera_names == ["cam0"] and take.fps == 10.0
-        assert take.n_frames >= len(captured)
+        assert take.camera_names == ["cam0"] and take.fps == FPS
+        assert take.n_frames >= 2
         assert len(take.backgrounds("cam0")) == BACKGROUND_FRAMES
         first = take.read(0).images["cam0"]
         assert first.shape == (ROI[1], ROI[0], 3)
         # The fake camera's pattern moves by one level per frame: consecutive frames differ.
         assert np.mean(np.abs(first.astype(float) - take.read(1).images["cam0"])) > 0.5
+        # One frame per trigger, every trigger answered: the Mono8 pattern (x + y + id) % 255
+        # steps by one camera frame id from each recorded frame to the next (MJPEG is lossy:
+        # the step is read from the best-fitting shift, not from exact pixels).
+        y, x = np.mgrid[0:ROI[1], 0:ROI[0]]
+        ids = []
+        for i in range(min(take.n_frames, 8)):
+            grey = take.read(i).images["cam0"][..., 1].astype(float)
+            errors = [np.mean(np.abs(grey - (x + y + k) % 255)) for k in range(255)]
+            ids.append(int(np.argmin(errors)))
+        assert [(b - a) % 255 for a, b in itertools.pairwise(ids)] == [1] * (len(ids) - 1)

@@ -71,8 +71,11 @@ def _register_reconstruction(sub: Any) -> None:
 
 #: Benchmark name -> the function that registers its sub-subcommand.
 def _register_service(sub: Any) -> None:
-    p = sub.add_parser("service", help="the multi-process service: replay fast and realtime "
-                       "(runs tools/bench_service.py; see its --help)")
+    # No options of its own ("+" prefix, no -h): every argument, --help included, goes to
+    # the script (REMAINDER alone does not take a first argument that looks like an option).
+    p = sub.add_parser("service", help="the multi-process service: replay fast (4 and 8 "
+                       "cameras) and realtime (runs tools/bench_service.py; see its --help)",
+                       prefix_chars="+", add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of tools/bench_service.py")
     p.set_defaults(func=run_service)
 

@@ -32,6 +32,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--resolution", type=int, default=128,
                    help="voxels along the volume's longest axis (128)")
     p.add_argument("--no-color", action="store_true", help="track on geometry only")
+    p.add_argument("--smoothing", type=int, metavar="W", default=None,
+                   help="width of the output moving average, odd (default: 5 with --pace "
+                        "fast, as track; 1, off, with --pace realtime, as live: a width W "
+                        "holds every pose (W-1)/2 frames)")
     p.add_argument("--seed", type=int, default=0, help="seeds every random draw (0)")
     p.add_argument("--publish", metavar="ENDPOINT", default=None,
                    help="also publish the pose stream on this endpoint (tcp://127.0.0.1:PORT)")
@@ -46,8 +50,6 @@ def register(subparsers: Any) -> None:
 def run_replay(args: argparse.Namespace) -> tuple[int, dict[str, Any], Any]:
     """Run the service on the take; (exit status, stats.json figures, supervisor)."""
     import json
-    import shutil
-    import tempfile
     from dataclasses import replace
     from pathlib import Path
 
@@ -59,6 +61,7 @@ def run_replay(args: argparse.Namespace) -> tuple[int, dict[str, Any], Any]:
         replay_config,
     )
     from service.errors import InputError
+    from service.lifecycle import make_run_folder, remove_run_folder
     from service.supervisor import Supervisor
 
     if args.workers < 1:
@@ -68,7 +71,9 @@ def run_replay(args: argparse.Namespace) -> tuple[int, dict[str, Any], Any]:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(out, f"cannot create the output folder: {exc.strerror}") from None
-    sockets = Path(tempfile.mkdtemp(prefix="hulltrack-"))
+    # The private run folder: IPC sockets and the grabbers' progress, with this process's
+    # pid file (a folder left by a supervisor killed with SIGKILL is removed here).
+    sockets = make_run_folder()
     try:
         if args.tcp is not None:
             p = int(args.tcp)
@@ -80,19 +85,32 @@ def run_replay(args: argparse.Namespace) -> tuple[int, dict[str, Any], Any]:
         sink = f"rrd:{Path(args.rrd).resolve()}" if args.rrd else (args.rerun or "off")
         config = replay_config(args.take, out, args.pace, endpoints=endpoints,
                                rerun_sink=sink, segmentation_workers=args.workers,
-                               tracker=TrackerConfig(colour=not args.no_color, seed=args.seed),
+                               tracker=_tracker_config(args, TrackerConfig),
                                resolution=args.resolution, publish=bool(args.publish),
                                record_take=getattr(args, "record_take", None))
         path = out / "service.toml"
         dump_config(config, path)
         (out / "stats.json").unlink(missing_ok=True)
-        supervisor = Supervisor(config, path)
+        supervisor = Supervisor(config, path, run_dir=sockets)
         status = supervisor.run()
         stats_file = out / "stats.json"
         stats = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
         return status, stats, supervisor
     finally:
-        shutil.rmtree(sockets, ignore_errors=True)
+        remove_run_folder(sockets)
+
+
+def _tracker_config(args: argparse.Namespace, kind: Any) -> Any:
+    """``[tracker]`` from the options (``--smoothing`` sets the width of either mode)."""
+    from service.errors import InputError
+
+    width = getattr(args, "smoothing", None)
+    if width is None:
+        return kind(colour=not args.no_color, seed=args.seed)
+    if width < 1 or width % 2 == 0:
+        raise InputError("--smoothing", f"{width}: must be a positive odd number")
+    return kind(colour=not args.no_color, seed=args.seed, smoothing=width,
+                live_smoothing=width)
 
 
 def drops_of(supervisor: Any) -> int:

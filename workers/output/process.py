@@ -8,8 +8,10 @@ Publishes: ``pose`` on a PUB socket bound at ``[endpoints].publish`` (header = o
 
 Writes, in ``[outputs].dir``: ``poses.jsonl`` (a line per frame, flushed, so a crash loses at
 most the line being written), ``poses.bvh`` at the end of a replay and on SIGTERM/SIGINT,
-``stats.json`` (frames, lost, dropped, throughput, latency percentiles, mean per-stage
-milliseconds) and, with a Rerun sink, the hull, the skeleton and the cost.
+``stats.json`` (frames, lost, dropped, ``untracked_init`` (frames passed on untracked while
+the live initialisation ran; not counted as lost), throughput, latency percentiles, mean and
+median per-stage milliseconds of the tracked frames) and, with a Rerun sink, the hull, the
+skeleton and the cost.
 """
 
 from __future__ import annotations
@@ -31,8 +33,11 @@ from service.transport import Sender
 #: Header fields of the internal pose stream that are not part of a poses.jsonl line.
 INTERNAL_FIELDS = ("v", "seq", "dims", "buffers", "missing", "voxel_size", "stamps")
 
-#: The stages whose departure times (``stamps``) travel with a frame, in pipeline order.
-STAGES = ("grab", "segment", "reconstruct", "track")
+#: The times (``stamps``) that travel with a frame, in pipeline order: departures from the
+#: grabber and the segmentation, the set's release in the reconstructor (``assembled``: its
+#: masks queued and waited for missing cameras until then), the hull's departure, its
+#: arrival at the tracker (``received``) and the pose's departure (after the moving average).
+STAGES = ("grab", "segment", "assembled", "reconstruct", "received", "track")
 
 
 class Recorder:
@@ -59,6 +64,8 @@ class Recorder:
         self.latency_ms: list[float] = []
         self.ms: dict[str, list[float]] = {}
         self.lost = self.dropped = 0
+        #: Frames passed on untracked while the (background) initialisation ran.
+        self.untracked_init = 0
         self.first_t_ns: int | None = None
         self.first_pose_ns: int | None = None
         self.steady: list[tuple[int, int]] = []
@@ -77,13 +84,18 @@ class Recorder:
         self.params.append([float(x) for x in record["params"]])
         if dims is not None:
             self.dims = dims
-        self.lost += int(bool(record.get("lost")) and not record.get("dropped"))
+        initialising = bool(record.get("initialising"))
+        self.lost += int(bool(record.get("lost")) and not record.get("dropped")
+                         and not initialising)
         self.dropped += int(bool(record.get("dropped")))
+        self.untracked_init += int(initialising)
         t_ns, pub = int(record["t_ns"]), int(record["published_ns"])
         if not record.get("dropped") and t_ns > 0:
-            self.latency_ms.append((pub - t_ns) / 1e6)
             if self.first_t_ns is None:
                 self.first_t_ns = t_ns
+            # An untracked frame is published at once: its latency says nothing of tracking.
+            if not initialising:
+                self.latency_ms.append((pub - t_ns) / 1e6)
         self.last_published_ns = pub
         if not record.get("dropped") and t_ns > 0:
             if self.first_pose_ns is None and not record.get("lost"):
@@ -95,8 +107,11 @@ class Recorder:
                 for stage, ns in (stamps or {}).items():
                     if stage in STAGES and int(ns) > 0:
                         self.stage_latency.setdefault(stage, []).append((int(ns) - t_ns) / 1e6)
-        for k, v in record.get("ms", {}).items():
-            self.ms.setdefault(k, []).append(float(v))
+        # Stage times of tracked frames only: an untracked frame costs the tracker nothing,
+        # and the initialisation frame of ``--pace fast`` costs seconds.
+        if not record.get("lost"):
+            for k, v in record.get("ms", {}).items():
+                self.ms.setdefault(k, []).append(float(v))
 
     def percentiles(self) -> tuple[float, float]:
         """Latency p50 and p95, milliseconds (NaN before the first pose)."""
@@ -120,6 +135,7 @@ class Recorder:
                     "max": float(np.max(v))}
 
         return {"frames": frames, "lost": self.lost, "dropped": self.dropped,
+                "untracked_init": self.untracked_init,
                 "fps": frames / span if span > 0 else 0.0, "seconds": span,
                 # After the initialisation (which alone takes seconds): the sustained rate
                 # and the latency of the frames captured once the first pose was out.
@@ -128,7 +144,8 @@ class Recorder:
                 "steady_latency_ms": pct([(p - t) / 1e6 for t, p in st]),
                 "steady_stage_latency_ms": {k: pct(self.stage_latency[k]) for k in STAGES
                                             if k in self.stage_latency},
-                "stage_ms": {k: float(np.mean(v)) for k, v in self.ms.items()}}
+                "stage_ms": {k: float(np.mean(v)) for k, v in self.ms.items()},
+                "stage_ms_p50": {k: float(np.median(v)) for k, v in self.ms.items()}}
 
     def finish(self) -> None:
         """Write poses.bvh (when a subject was initialised) and stats.json; close poses.jsonl."""
@@ -239,6 +256,7 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
 def _figures(recorder: Recorder) -> dict[str, Any]:
     p50, p95 = recorder.percentiles()
     return {"latency_ms": [p50, p95], "lost": recorder.lost, "set_dropped": recorder.dropped,
+            "untracked_init": recorder.untracked_init,
             "poses": len(recorder.params)}
 
 

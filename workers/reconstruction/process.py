@@ -13,7 +13,10 @@ segmentation workers finish them out of order. A set that still misses a camera
 missing camera has arrived (a camera's frames arrive in order, so the missing ones will not
 come), is completed without it (the hull keeps
 that camera's previous mask; ``[sync].missing = "complete"``, at least
-``[sync].min_cameras``) or passed on as dropped; both are counted. With back-pressure
+``[sync].min_cameras``) or passed on as dropped; both are counted. Live, an incomplete set
+(complete or not) is dropped at once when a newer set is already complete (``stale``,
+drop-oldest). With
+back-pressure
 (``replay --pace fast``) nothing is missing unless a worker died, so a set only times out
 once a newer set has arrived as well, and after at least ``FAST_TIMEOUT_S``.
 """
@@ -70,15 +73,21 @@ class MaskSets:
         Fewest cameras a completed set needs (fewer: dropped).
     need_newer : bool
         Only time a set out once a newer set has started (back-pressure mode).
+    skip_stale : bool
+        Live drop-oldest: a set is dropped at once (counted ``stale``) when a newer set is
+        already complete: its hull would only delay the newer one's (the incremental hull
+        does not need every frame).
     """
 
     def __init__(self, cameras: list[str], timeout_s: float, complete_missing: bool,
-                 min_cameras: int, need_newer: bool) -> None:
+                 min_cameras: int, need_newer: bool, skip_stale: bool = False) -> None:
         self.cameras = list(cameras)
         self.timeout_s = timeout_s
         self.complete_missing = complete_missing
         self.min_cameras = min(min_cameras, len(cameras))
         self.need_newer = need_newer
+        self.skip_stale = skip_stale
+        self.stale = 0
         self.sets: dict[int, MaskSet] = {}
         self.newest: dict[str, int] = {}
         self.last_released = -1
@@ -104,6 +113,15 @@ class MaskSets:
             seq = min(self.sets)
             s = self.sets[seq]
             missing = [c for c in self.cameras if c not in s.messages]
+            if self.skip_stale and any(
+                    len(t.messages) == len(self.cameras) for q, t in self.sets.items()
+                    if q > seq):
+                self.stale += 1
+                self.dropped += 1
+                del self.sets[seq]
+                self.last_released = seq
+                out.append(Ready(seq, s.messages, missing, True))
+                continue
             if missing:
                 # A camera's frames arrive in order (one grabber thread, one owning
                 # segmentation worker, FIFO sockets): once a later frame of every missing
@@ -137,8 +155,10 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
     rt = WorkerRuntime(config.endpoints.status, "reconstruction", "hull",
                        config.supervisor.heartbeat_s)
     try:
+        # Live, room for two sets per queue side: the drop-oldest decision is taken here by
+        # whole sets (MaskSets.skip_stale) rather than by a full queue, mask by mask.
         pull = rt.socket(zmq.PULL, config.endpoints.masks, bind=True,
-                         hwm=hwm * max(1, len(config.cameras)))
+                         hwm=hwm * max(1, len(config.cameras)) * (2 if live else 1))
         # Live: the link into the tracker (the slowest stage) holds one hull and small kernel
         # buffers, so that the tracker's drain finds the newest hull, not one frames old.
         push = rt.socket(zmq.PUSH, config.endpoints.hull, bind=False, hwm=1 if live else hwm)
@@ -171,7 +191,7 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                                                                   FAST_TIMEOUT_S)
         sets = MaskSets(names, timeout_s,
                         config.sync.missing == "complete", config.sync.min_cameras,
-                        need_newer=not live)
+                        need_newer=not live, skip_stale=live)
         voxel_size = float(grid.voxel_size)
         eos: wire.Message | None = None
         rt.heartbeat.beat("ready")
@@ -198,7 +218,7 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                     rt.heartbeat.beat("done")
                     eos = None
             rt.heartbeat.beat(completed=sets.completed, incomplete=sets.incomplete,
-                              set_dropped=sets.dropped, late=sets.late,
+                              set_dropped=sets.dropped, stale=sets.stale, late=sets.late,
                               send_dropped=sender.dropped)
         return rt.stop.exit_status
     finally:
@@ -224,6 +244,7 @@ def _emit(ready: Ready, order: list[str], hull: Any, texturer: Any, sender: Send
         sender.send("hull", header)
         rt.heartbeat.dropped += 1
         return
+    assembled_ns = time.time_ns()
     t0 = time.perf_counter()
     masks = {cam: m.arrays[0] for cam, m in msgs.items()}
     hull.update(masks)
@@ -238,10 +259,11 @@ def _emit(ready: Ready, order: list[str], hull: Any, texturer: Any, sender: Send
     header["ms"] = {"segment": segment_ms, "reconstruct": (t1 - t0) * 1e3,
                     "texture": (t2 - t1) * 1e3}
     # When the last camera's frame left the grabber and its mask the segmentation: the
-    # set waited for the slowest; then when the hull left here.
+    # set waited for the slowest; when the set was released here (queueing and waiting for
+    # missing cameras end), then when the hull left.
     header["stamps"] = {"grab": max((int(x.get("grab", 0)) for x in stamps), default=0),
                         "segment": max((int(x.get("segment", 0)) for x in stamps), default=0),
-                        "reconstruct": time.time_ns()}
+                        "assembled": assembled_ns, "reconstruct": time.time_ns()}
     sender.send("hull", header, arrays)
     rt.heartbeat.processed((t2 - t0) * 1e3)
 

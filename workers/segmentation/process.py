@@ -10,8 +10,10 @@ Publishes: ``mask/<cam>`` on a PUSH socket connected to the reconstructor's
 Background: a replay uses the take's empty-scene images; live cameras use their first
 ``BACKGROUND_FRAMES`` frames (the scene must be empty at start-up).
 
-Live mode drains the queue before each frame and keeps only the newest frame per camera
-(drop-oldest, counted); ``--pace fast`` processes everything (back-pressure).
+Live mode drains the queue before each frame and keeps the newest frame set of its cameras
+(and newer frames): older frames are dropped by whole sets, never one camera's frame alone,
+so the sets that go on are complete (:func:`service.transport.drop_stale_sets`; counted);
+``--pace fast`` processes everything (back-pressure).
 """
 
 from __future__ import annotations
@@ -46,21 +48,28 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         pull = rt.ctx.socket(zmq.DEALER)
         pull.setsockopt(zmq.IDENTITY, worker_identity(args.index or 0))
         pull.setsockopt(zmq.LINGER, 0)
-        pull.setsockopt(zmq.RCVHWM, hwm)
+        # Live, room for 2 * hwm_live frame sets of this worker's cameras: a full queue
+        # makes the grabber drop single camera frames (and break sets up); this worker
+        # drains its queue before each batch and drops whole sets itself (drop_stale_sets),
+        # so the room costs no latency.
+        mine = [c for c in config.camera_names
+                if camera_worker(config.camera_names, c, config.segmentation_workers)
+                == (args.index or 0)]
+        set_hwm = 2 * hwm * max(1, len(mine)) if live else hwm
+        pull.setsockopt(zmq.RCVHWM, set_hwm)
         pull.setsockopt(zmq.SNDHWM, hwm)
         for endpoint in config.frame_endpoints():
             pull.connect(endpoint)
         rt._sockets.append(pull)
-        push = rt.socket(zmq.PUSH, config.endpoints.masks, bind=False, hwm=hwm)
+        push = rt.socket(zmq.PUSH, config.endpoints.masks, bind=False, hwm=set_hwm)
         sender = Sender(push, live, rt.stop)
         segmenters: dict[str, Any] = {}
         pending_backgrounds: dict[str, list[np.ndarray]] = {}
+        # Live: drop whole frame sets of this worker's cameras, never one camera's frame.
+        reached: dict[str, int] = {}
         if config.mode == "replay":
             from service.take import Take
 
-            mine = [c for c in config.camera_names
-                    if camera_worker(config.camera_names, c, config.segmentation_workers)
-                    == (args.index or 0)]
             with Take.open(config.take) as take:  # type: ignore[arg-type]
                 for cam in mine:
                     backgrounds = take.backgrounds(cam)
@@ -73,7 +82,7 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         rt.heartbeat.beat("ready")
         source = "frames"
         while not rt.stop():
-            batch = receive_batch(pull, rt.heartbeat, live, source)
+            batch = receive_batch(pull, rt.heartbeat, live, source, sets=(reached, mine))
             if batch is None:
                 continue
             for msg in batch:

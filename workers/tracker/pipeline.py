@@ -21,10 +21,16 @@ All of that per-frame logic is :class:`FrameTracker`, which knows nothing of tak
 or sockets: :class:`TakePipeline` feeds it the hulls it reconstructs, the live
 service's tracker process (:mod:`workers.tracker.process`) the hulls it receives,
 so ``replay`` gives the poses of ``track``.
+
+Live, the initialisation (seconds) can run on a background thread
+(``FrameTracker(..., background_init=True)``): the frames that arrive meanwhile come
+out at once as lost and ``initialising`` (untracked, not dropped), and tracking starts
+from the initialised pose on the newest hull once the thread is done.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -50,6 +56,10 @@ from workers.tracker.init import (
 from workers.tracker.model import BodyModel
 from workers.tracker.objective import Objective
 from workers.tracker.tracker import FrameResult, Tracker, TrackerSettings, TrajectorySmoother
+
+#: The background initialisation's catch-up tracks every this many hulls that arrived while
+#: it ran (2: like a 15 fps camera; half the work of tracking them all).
+CATCH_UP_STRIDE = 2
 
 
 @dataclass(frozen=True)
@@ -112,6 +122,9 @@ class TrackedFrame:
         The subject's lengths when the frame came out (None before the initialisation).
     extra : dict
         Whatever the caller passed along with the frame, untouched.
+    initialising : bool
+        Not tracked because the background initialisation was still running (the
+        result is lost; see ``FrameTracker(background_init=True)``).
     """
 
     result: FrameResult
@@ -121,6 +134,7 @@ class TrackedFrame:
     colours: np.ndarray | None = None
     dims: BodyDimensions | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    initialising: bool = False
 
     def record(self, fps: float, published_ns: int = 0) -> dict[str, Any]:
         """The frame's ``poses.jsonl`` line (:func:`service.poses.pose_record`).
@@ -157,22 +171,49 @@ class FrameTracker:
         Called once, with a message naming the frames and the last reason, when none of
         the first ``init_frames`` frames shows the spread-arms pose; the search goes on.
         When None, :class:`NoSpreadPose` is raised with that message instead.
+    background_init : bool
+        Run each initialisation attempt on a background thread (live service): a hull
+        that arrives while one runs is not tracked but comes out at once, lost and
+        ``initialising``; the first hull after a successful attempt is tracked from the
+        initialised pose. ``init_frames`` then counts frames whose attempt failed. The
+        attempts are the same computation as in the foreground (same generator, nothing
+        else draws from it meanwhile), but which hulls they see depends on timing.
+    on_init_thread : callable, optional
+        Called first on each background thread (e.g. to lower its scheduling priority).
     """
 
     def __init__(self, settings: PipelineSettings, voxel_size: float,
-                 on_no_spread: Callable[[str], None] | None = None) -> None:
+                 on_no_spread: Callable[[str], None] | None = None,
+                 background_init: bool = False,
+                 on_init_thread: Callable[[], None] | None = None) -> None:
         self.settings = settings
         self.voxel_size = float(voxel_size)
         self.on_no_spread = on_no_spread
+        self.background_init = background_init
+        self.on_init_thread = on_init_thread
         self.rng = np.random.default_rng(settings.seed)
         self.tracker: Tracker | None = None
         self.initialisation: Initialisation | None = None
         self.last_reason = ""
+        #: Frames passed on untracked while a background initialisation ran.
+        self.untracked_init = 0
+        #: Seconds the background initialisation attempts took, in order.
+        self.init_seconds: list[float] = []
         self._smoother = TrajectorySmoother(settings.tracker.smoothing_width)
         self._pending: dict[int, tuple[dict[str, float], int, np.ndarray,
-                                       np.ndarray | None, dict[str, Any]]] = {}
+                                       np.ndarray | None, dict[str, Any], bool]] = {}
         self._first: int | None = None
         self._reported = False
+        self._attempts = 0
+        self._job: threading.Thread | None = None
+        self._job_result: tuple[Initialisation, Tracker] | None = None
+        self._job_error: BaseException | None = None
+        # Hulls received while a background attempt runs, (frame, voxels, colours): once
+        # initialised, the thread tracks through them (every CATCH_UP_STRIDE-th) to bring
+        # the pose up to date before handing the tracker over. Guarded by _lock.
+        self._backlog: list[tuple[int, np.ndarray, np.ndarray | None]] = []
+        self._lock = threading.Lock()
+        self._stopped = threading.Event()
 
     @property
     def model(self) -> BodyModel | None:
@@ -210,12 +251,17 @@ class FrameTracker:
         if self._first is None:
             self._first = frame
         result: FrameResult | None = None
+        initialising = False
         if voxels is not None:
-            if self.tracker is None:
+            if self.tracker is None and self.background_init:
+                initialising = not self._collect_background(frame, voxels, colours)
+                if initialising:
+                    self._start_background(voxels, colours)
+            if self.tracker is None and not self.background_init:
                 result = self._try_initialise(frame, voxels, colours)
                 if result is None:
                     self._check_search(frame)
-            else:
+            elif self.tracker is not None:
                 result = self.tracker.track(frame, voxels, self.voxel_size, colours)
                 if result.lost and self.tracker.lost_run >= self.settings.reinit_after:
                     self._try_reinitialise(voxels)
@@ -223,20 +269,128 @@ class FrameTracker:
             # A dropped (or not yet initialised) frame keeps the last state, as lost ones do.
             params = self.tracker.current.copy() if self.tracker is not None else np.zeros(24)
             result = FrameResult(frame, params, float("inf"), 0.0, 0, True, 0.0)
+        self.untracked_init += int(initialising)
         stage_ms = {**(ms or {}), "track": (time.perf_counter() - t0) * 1e3}
         kept = voxels if voxels is not None else np.empty((0, 3), np.float32)
-        self._pending[frame] = (stage_ms, int(t_ns), kept, colours, dict(extra or {}))
+        self._pending[frame] = (stage_ms, int(t_ns), kept, colours, dict(extra or {}),
+                                initialising)
         return [self._emit(r) for r in self._smoother.push(result)]
 
     def flush(self) -> list[TrackedFrame]:
-        """The frames the moving average still holds (end of the take or stream)."""
+        """The frames the moving average still holds (end of the take or stream).
+
+        A background initialisation still running is abandoned (its thread is a daemon and
+        skips the catch-up).
+        """
+        self._stopped.set()
         return [self._emit(r) for r in self._smoother.flush()]
 
+    @property
+    def initialising(self) -> bool:
+        """A background initialisation attempt is running (or done, not yet taken up)."""
+        return self._job is not None
+
+    def wait_for_initialisation(self, timeout_s: float | None = None) -> bool:
+        """Wait for a running background attempt; True when none is running any more.
+
+        Its outcome is taken up by the next :meth:`push`.
+        """
+        if self._job is not None:
+            self._job.join(timeout_s)
+            return not self._job.is_alive()
+        return True
+
     def _emit(self, result: FrameResult) -> TrackedFrame:
-        stage_ms, t_ns, voxels, colours, extra = self._pending.pop(result.frame)
+        stage_ms, t_ns, voxels, colours, extra, initialising = self._pending.pop(result.frame)
         model = self.model
         return TrackedFrame(result, stage_ms, t_ns, voxels, colours,
-                            model.dims if model is not None else None, extra)
+                            model.dims if model is not None else None, extra, initialising)
+
+    def _start_background(self, voxels: np.ndarray, colours: np.ndarray | None) -> None:
+        if self._job is not None:
+            return
+        # Copies: the caller's arrays may be views of receive buffers that are reused.
+        voxels = np.array(voxels, copy=True)
+        colours = None if colours is None else np.array(colours, copy=True)
+
+        def attempt() -> None:
+            t0 = time.perf_counter()
+            try:
+                if self.on_init_thread is not None:
+                    self.on_init_thread()
+                ini, tracker = self._initialise(voxels, colours)
+                self._catch_up(tracker)
+            except BaseException as exc:  # handed to the receiving thread by _collect
+                with self._lock:
+                    self._job_error = exc
+                    self.init_seconds.append(time.perf_counter() - t0)
+                return
+            with self._lock:
+                self.init_seconds.append(time.perf_counter() - t0)
+                if self._backlog:  # arrived since the last catch-up round: not needed
+                    self._backlog.clear()
+                self._job_result = (ini, tracker)
+
+        with self._lock:
+            self._job_result = self._job_error = None
+            self._backlog.clear()
+        self._job = threading.Thread(target=attempt, name="hulltrack-init", daemon=True)
+        self._job.start()
+
+    def _catch_up(self, tracker: Tracker) -> None:
+        """Track through the hulls that arrived during the initialisation (background).
+
+        The subject moved on while the initialisation ran (seconds): starting the tracker
+        from the initialised pose on the newest hull would ask it to bridge all that
+        motion in one frame. Every ``CATCH_UP_STRIDE``-th hull is tracked instead, round
+        after round, until a round finds fewer than that many new hulls; each round is
+        shorter than the last (tracking a hull takes less than a frame period).
+        """
+        while not self._stopped.is_set():
+            with self._lock:
+                if len(self._backlog) < CATCH_UP_STRIDE:
+                    return
+                items, self._backlog = self._backlog, []
+            for frame, voxels, colours in items[CATCH_UP_STRIDE - 1::CATCH_UP_STRIDE]:
+                tracker.track(frame, voxels, self.voxel_size, colours)
+
+    def _collect_background(self, frame: int, voxels: np.ndarray,
+                            colours: np.ndarray | None) -> bool:
+        """Take up a finished background attempt's outcome; True when now initialised.
+
+        While an attempt runs, the hull joins its catch-up backlog.
+        """
+        job = self._job
+        if job is None:
+            return False
+        with self._lock:
+            finished = self._job_result is not None or self._job_error is not None
+            if not finished:
+                self._backlog.append((frame, np.array(voxels, copy=True),
+                                      None if colours is None else np.array(colours, copy=True)))
+                return False
+            result, self._job_result = self._job_result, None
+            error, self._job_error = self._job_error, None
+        job.join()
+        self._job = None
+        self._attempts += 1
+        if result is not None:
+            self.initialisation, self.tracker = result
+            return True
+        if isinstance(error, NoSpreadPose):
+            self.last_reason = str(error)
+            assert self._first is not None
+            # ``init_frames`` counts failed attempts here: the frames seen meanwhile were
+            # never tried.
+            if self._attempts >= self.settings.init_frames and not self._reported:
+                message = f"{self._attempts} attempts from frame {self._first}: {error}"
+                if self.on_no_spread is None:
+                    raise NoSpreadPose(message)
+                self._reported = True
+                self.on_no_spread(message)
+        elif error is not None:
+            raise error
+        return False
 
     def _check_search(self, frame: int) -> None:
         assert self._first is not None
@@ -248,23 +402,28 @@ class FrameTracker:
         self._reported = True
         self.on_no_spread(message)
 
-    def _try_initialise(self, frame: int, voxels: np.ndarray,
-                        colours: np.ndarray | None) -> FrameResult | None:
-        t0 = time.perf_counter()
-        try:
-            ini = initialise(voxels, self.voxel_size, self.rng,
-                             max_distance=self.settings.tracker.max_distance,
-                             shape=self.settings.refine_shape)
-        except NoSpreadPose as exc:
-            self.last_reason = str(exc)
-            return None
-        self.initialisation = ini
+    def _initialise(self, voxels: np.ndarray,
+                    colours: np.ndarray | None) -> tuple[Initialisation, Tracker]:
+        """The spread-arms initialisation and a tracker started from it (NoSpreadPose)."""
+        ini = initialise(voxels, self.voxel_size, self.rng,
+                         max_distance=self.settings.tracker.max_distance,
+                         shape=self.settings.refine_shape)
         colour_model = None
         if colours is not None:
             colour_model = ColourModel.from_initialisation(
                 ini.model, ini.params, voxels, colours, self.rng, self.settings.colour_settings)
-        self.tracker = Tracker(ini.model, ini.params, self.settings.tracker, self.rng,
-                               colour_model)
+        tracker = Tracker(ini.model, ini.params, self.settings.tracker, self.rng, colour_model)
+        return ini, tracker
+
+    def _try_initialise(self, frame: int, voxels: np.ndarray,
+                        colours: np.ndarray | None) -> FrameResult | None:
+        t0 = time.perf_counter()
+        try:
+            self.initialisation, self.tracker = self._initialise(voxels, colours)
+        except NoSpreadPose as exc:
+            self.last_reason = str(exc)
+            return None
+        ini = self.initialisation
         ms = (time.perf_counter() - t0) * 1e3
         return FrameResult(frame, ini.params.copy(), ini.cost, 1.0, 0, False, ms)
 

@@ -4,7 +4,9 @@ Subscribes to: ``hull`` and ``control`` on a PULL socket bound at ``[endpoints].
 Publishes: ``pose`` (the fields of a ``poses.jsonl`` line, without ``published_ns``, plus
 ``dims``; with ``[rerun].hull`` also the hull's positions and colours as buffers) on a PUSH
 socket connected to the output's ``[endpoints].poses``; ``control`` ``eos`` after the last
-pose; ``stats`` on the status stream.
+pose; ``stats`` on the status stream (with ``untracked_init``, ``init_s``: seconds of the
+background initialisation attempts, ``track_cpu_ms``: the median CPU time of this thread per
+tracked frame).
 
 The per-frame logic (initialisation from the spread-arms pose, tracking, re-initialisation
 after lost frames, the output's moving average, the pose record) is
@@ -12,12 +14,22 @@ after lost frames, the output's moving average, the pose record) is
 received hull at a time, so ``replay`` gives the poses of ``track``. Unlike ``track`` a
 missing spread-arms pose does not end the service: it is logged once, the frames stay lost
 and the search goes on.
+
+Live (cameras, ``replay --pace realtime``) the initialisation, which takes seconds, runs on
+a background thread (niceness raised by ``INIT_NICENESS``) while this loop keeps
+receiving hulls and passes each on at once as ``"lost": true, "initialising": true``
+(counted ``untracked_init``, not dropped); the first hull after it is tracked from the
+initialised pose. ``--pace fast`` initialises in the loop, as ``track`` does, so its poses
+are ``track``'s.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import threading
 import time
+from collections import deque
 
 import numpy as np
 import zmq
@@ -27,6 +39,24 @@ from service.lifecycle import WorkerRuntime, log
 from service.transport import Sender, receive_batch
 from workers.tracker.pipeline import FrameTracker, PipelineSettings, TrackedFrame
 from workers.tracker.tracker import Tracker
+
+#: Niceness added to the background initialisation thread (live). A positive value lets the
+#: stages that must keep up with the cameras have the cores first, but on a machine busy with
+#: other work it starves the initialisation: with 10, on the 2 shared cores of the benchmark
+#: (load 5-6), it had not finished after the 10 s replay. Hence 0.
+INIT_NICENESS = 0
+
+
+def lower_thread_priority(increment: int = INIT_NICENESS) -> None:
+    """Raise the calling thread's niceness by ``increment`` (Linux: per thread; else no-op)."""
+    native_id = getattr(threading, "get_native_id", None)
+    if native_id is None or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+    except OSError:  # not permitted or not supported: only the scheduling changes
+        pass
 
 
 def warm_up(settings: PipelineSettings, voxel_size: float) -> None:
@@ -51,7 +81,11 @@ def warm_up(settings: PipelineSettings, voxel_size: float) -> None:
 
 
 def pipeline_settings(config: ServiceConfig) -> PipelineSettings:
-    """The one-process pipeline's settings from ``[tracker]`` and ``[volume]``."""
+    """The one-process pipeline's settings from ``[tracker]`` and ``[volume]``.
+
+    The moving average is ``[tracker].live_smoothing`` wide live (1, off, by default: every
+    pose out at once) and ``[tracker].smoothing`` wide with back-pressure (as ``track``).
+    """
     from workers.tracker.tracker import TrackerSettings
 
     t = config.tracker
@@ -59,7 +93,8 @@ def pipeline_settings(config: ServiceConfig) -> PipelineSettings:
         resolution=config.volume.resolution, footprint=config.volume.footprint,
         colour=t.colour, seed=t.seed, init_frames=t.init_frames, reinit_after=t.reinit_after,
         tracker=TrackerSettings(optimizer=t.optimizer, sampling=t.sampling,
-                                smoothing_width=t.smoothing))
+                                smoothing_width=t.live_smoothing if config.live
+                                else t.smoothing))
 
 
 def main(config: ServiceConfig, args: argparse.Namespace) -> int:
@@ -106,6 +141,8 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                 record.pop("published_ns", None)
                 if extra.get("dropped"):
                     record["dropped"] = True
+                elif item.initialising:
+                    record["initialising"] = True
                 header = {"seq": int(extra.get("seq", item.result.frame)), **record,
                           "missing": extra.get("missing", []), "voxel_size": stream.voxel_size}
                 if item.dims is not None:
@@ -113,6 +150,8 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                 header["stamps"] = {**extra.get("stamps", {}), "track": time.time_ns()}
                 arrays = extra.get("arrays", []) if forward_hull else []
                 sender.send("pose", header, arrays)
+
+        track_cpu_ms: deque[float] = deque(maxlen=500)
 
         def no_spread(message: str) -> None:
             log("tracker", f"no spread-arms pose in {message} (still searching)", 4)
@@ -131,23 +170,36 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                     rt.heartbeat.beat("done")
                     continue
                 if stream is None:
-                    stream = FrameTracker(settings, float(msg.header["voxel_size"]), no_spread)
+                    stream = FrameTracker(settings, float(msg.header["voxel_size"]), no_spread,
+                                          background_init=live,
+                                          on_init_thread=lower_thread_priority)
+                received_ns = time.time_ns()
                 t0 = time.perf_counter()
+                c0 = time.thread_time()
                 dropped = bool(msg.header.get("dropped"))
                 voxels = None if dropped else msg.arrays[0]
                 colours = msg.arrays[1] if len(msg.arrays) > 1 and settings.colour else None
                 extra = {"seq": msg.seq, "dropped": dropped,
                          "missing": msg.header.get("missing", []),
-                         "stamps": dict(msg.header.get("stamps", {})),
+                         "stamps": {**msg.header.get("stamps", {}), "received": received_ns},
                          "arrays": [a.copy() for a in msg.arrays] if forward_hull else []}
                 frame = int(msg.header.get("frame", msg.seq))
+                tracked_before = stream.tracker is not None
                 publish(stream.push(frame, msg.t_ns, voxels, colours,
                                     dict(msg.header.get("ms", {})), extra))
+                if tracked_before and voxels is not None:
+                    # This thread's CPU time: what tracking costs, whatever else shares the
+                    # core (the wall-clock ``track`` ms include waiting for it).
+                    track_cpu_ms.append((time.thread_time() - c0) * 1e3)
                 rt.heartbeat.processed((time.perf_counter() - t0) * 1e3)
-            rt.heartbeat.beat(send_dropped=sender.dropped)
+            rt.heartbeat.beat(send_dropped=sender.dropped,
+                              untracked_init=stream.untracked_init if stream else 0,
+                              init_s=sum(stream.init_seconds) if stream else 0.0,
+                              track_cpu_ms=(float(np.median(track_cpu_ms))
+                                            if track_cpu_ms else 0.0))
         return rt.stop.exit_status
     finally:
         rt.close()
 
 
-__all__ = ["main", "pipeline_settings", "warm_up"]
+__all__ = ["INIT_NICENESS", "lower_thread_priority", "main", "pipeline_settings", "warm_up"]
