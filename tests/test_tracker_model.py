@@ -582,3 +582,37 @@ def test_constrain_validates_and_limits_are_configurable() -> None:
     assert lim.is_feasible(p, lim.JointLimits().widened(15.0))
     assert lim.constrain(p, lim.JointLimits(elbow_max=120.0))[20] == pytest.approx(
         math.radians(120))
+
+
+def test_skin_linearised_matches_a_chained_reference_with_other_lengths(model: BodyModel) -> None:
+    rng = np.random.default_rng(7)
+    p = _random_params(rng)
+    other = replace(model.dims, spine=0.5, thigh=0.47, forearm=0.23, shoulder_half_width=0.2)
+    local = model.local_coordinates + rng.normal(0.0, 0.01, model.local_coordinates.shape)
+    points, jac = model.skin_linearised(p, other, local, jacobian=True)
+    # Reference: sum_k w_k M_s(p; other lengths) [l_k; 1] with the chained 4x4 transforms.
+    posed = _chain(p, other)
+    expected = np.zeros((model.n_vertices, 3))
+    for k in range(model.skin_segments.shape[1]):
+        M = np.stack([posed[SEGMENTS[s]] for s in model.skin_segments[:, k]])
+        lh = np.c_[local[:, k], np.ones(model.n_vertices)]
+        expected += model.skin_weights[:, k:k + 1] * np.einsum("vij,vj->vi", M, lh)[:, :3]
+    np.testing.assert_allclose(points, expected, atol=1e-10)
+    # With the model's own lengths and coordinates it is skin() and skin_with_jacobian().
+    own, own_jac = model.skin_linearised(p, model.dims, model.local_coordinates, True)
+    np.testing.assert_allclose(own, model.skin(p), atol=1e-12)
+    ids = np.arange(0, model.n_vertices, 97)
+    assert jac is not None and own_jac is not None
+    np.testing.assert_allclose(own_jac[ids], model.jacobian(p, ids), atol=1e-12)
+    # The Jacobian with other lengths against central differences.
+    h = 1e-6
+    for j in (2, 4, 8, 13, 20, 23):
+        dp = np.zeros(24)
+        dp[j] = h
+        fd = (model.skin_linearised(p + dp, other, local)[0]
+              - model.skin_linearised(p - dp, other, local)[0]) / (2 * h)
+        np.testing.assert_allclose(jac[:, :, j], fd, atol=2e-7)
+    with pytest.raises(ValueError, match="local"):
+        model.skin_linearised(p, model.dims, np.zeros((3, 2, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        model.skin_linearised(p, model.dims, np.full(model.local_coordinates.shape, np.nan))

@@ -37,15 +37,17 @@ neck, head, hip joint spacing, foot) the model's default 1.75 m proportions
 are used as ratios; the table below marks which. The arms are then rescaled
 so that the shoulder-to-finger-tip distance matches the measured span
 (within +-15 %). The abduction of the arms and legs is measured from the
-hands' and feet's positions.
+hands' and feet's positions. These are the starting values of the shape fit.
 
-Refinement
-----------
-The pose is then refined by SMD on the first frame with all 24 parameters
-free (``refine_rounds`` rounds of torso then limbs), for each heading
-candidate. Girths (BodyShape) are the defaults scaled to the height;
-refining lengths and girths on the first frames is not done yet (see
-docs/tracker.md).
+Shape and pose fit
+------------------
+With ``shape=True`` (the default) the lengths, widths and girths are then fitted
+to the hull together with the pose (:func:`fit_body`, :func:`fit_shape`:
+Levenberg-Marquardt on a coarse mesh linear in the shape factors, a symmetric
+model-to-hull and hull-to-model cost, several starts); the full mesh is built
+once with the result. With ``shape=False`` the table-scaled model's pose is
+refined by SMD (``refine_rounds`` rounds of torso then limbs) for each heading
+candidate. See docs/initialisation.md for the measurements.
 """
 
 from __future__ import annotations
@@ -58,13 +60,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service import skeleton as sk
-from workers.tracker.model import BodyModel
+from workers.tracker.mesh import BodyShape, MeshResolution, vertex_normals
+from workers.tracker.model import BodyModel, check_params
 from workers.tracker.objective import Objective
 from workers.tracker.sampling import (
     LIMB_PARTS,
     TORSO_PARTS,
-    DeterministicSampler,
-    SamplingRules,
     StochasticSampler,
 )
 from workers.tracker.smd import ALL_FREE, LIMB_FREE, SMD, TORSO_FREE
@@ -279,120 +280,309 @@ def refine(model: BodyModel, params: F64, objective: Objective, rng: np.random.G
     return p, objective.cost(p, check)
 
 
-#: Shape factors the first-frame refinement varies: lengths (groups of
-#: :class:`~service.skeleton.BodyDimensions` fields scaled together) and girths
-#: (:class:`~workers.tracker.mesh.BodyShape` factors). A whole leg scales as one:
-#: in the spread-arms pose the legs are straight, so the hull shows their length
-#: but not where along them the knee lies; the table's ratio stays the best guess
-#: for that (separate thigh and shank factors moved the knees the wrong way in a
-#: test with a non-table subject). The arms are left out: their length is already
-#: measured directly from the span (:func:`initial_pose`), more precisely than
-#: the objective's weak preference (a 4 % arm step moved them away from the truth
-#: in the same test).
-SHAPE_LENGTHS: dict[str, tuple[str, ...]] = {
-    "spine": ("spine",),
-    "legs": ("thigh", "shank", "ankle_height"),
+#: The shape parameters :func:`fit_shape` fits: BodyDimensions fields (lengths,
+#: metres; left and right alike) and BodyShape girth factors, each as a factor on
+#: the table-scaled starting value, with the prior's relative standard deviation.
+#: ``head_radius`` follows ``neck_to_head`` (the hull's head top is not trusted).
+FIT_LENGTHS: dict[str, tuple[tuple[str, ...], float]] = {
+    "spine": (("spine", "shoulder_drop"), 0.12),
+    "neck_head": (("neck_to_head", "head_radius"), 0.12),
+    "upper_arm": (("upper_arm",), 0.15),
+    "forearm": (("forearm",), 0.15),
+    "hand": (("hand",), 0.30),
+    "thigh": (("thigh",), 0.12),
+    "shank": (("shank",), 0.12),
+    "ankle_height": (("ankle_height",), 0.25),
+    "shoulder_width": (("shoulder_half_width",), 0.12),
+    "hip_width": (("hip_half_width",), 0.25),
 }
-SHAPE_GIRTHS: tuple[str, ...] = ("torso_girth", "arm_girth", "leg_girth")
+FIT_GIRTHS: dict[str, float] = {"torso_girth": 0.15, "arm_girth": 0.2, "leg_girth": 0.2}
+
+#: The coarse mesh the shape is fitted on (about 3 500 vertices instead of 18 600).
+FIT_RESOLUTION = MeshResolution(torso_rings=40, torso_around=32, arm_rings=30, arm_around=14,
+                                leg_rings=36, leg_around=16, foot_rings=10, foot_around=12)
 
 
-def _shaped(model: BodyModel, factors: dict[str, float]) -> BodyModel:
-    base = model.dims
-    dims = replace(base, **{f: getattr(base, f) * factors[group]
-                            for group, fields in SHAPE_LENGTHS.items() for f in fields})
-    shape = replace(model.shape, **{g: getattr(model.shape, g) * factors[g]
-                                    for g in SHAPE_GIRTHS})
-    return model.with_shape(dims, shape)
+@dataclass(frozen=True)
+class ShapeFit:
+    """Result of :func:`fit_shape`.
+
+    Attributes
+    ----------
+    dims : BodyDimensions
+        Fitted segment lengths, metres.
+    shape : BodyShape
+        Fitted girths.
+    params : ndarray, shape (24,)
+        Fitted pose.
+    cost : float
+        Final robust mean squared distance (both directions), square metres.
+    factors : dict of str to float
+        The fitted factors on the starting values (:data:`FIT_LENGTHS`, :data:`FIT_GIRTHS`).
+    """
+
+    dims: sk.BodyDimensions
+    shape: BodyShape
+    params: F64
+    cost: float
+    factors: dict[str, float]
 
 
-def refine_shape(model: BodyModel, params: F64, objective: Objective, seed: int = 0,
-                 steps: tuple[float, ...] = (0.04, 0.02), fit_iterations: int = 12,
-                 min_gain: float = 0.005,
-                 ) -> tuple[BodyModel, F64, float]:
-    """Refine limb lengths and girths on the first frame (paper 4.1, "refined").
+class _LinearShape:
+    """The coarse model with its vertices linear in the shape factors.
 
-    A coordinate search over the factors of :data:`SHAPE_LENGTHS` and
-    :data:`SHAPE_GIRTHS`: each factor in turn is multiplied by ``1 +- step``
-    (and legs traded against the spine at constant stature),
-    the pose re-fitted from ``params`` (SMD over all 24 DOF, then the limbs,
-    with the same seeded draws for every candidate so that candidates differ
-    only by their shape), and the candidate kept when the mean distance of a
-    dense fixed sample (three times the tracking quotas on every part) drops
-    by ``min_gain``. The hull, not any ground truth, decides.
+    ``local(theta) = local_0 + sum_k (theta_k - 1) dlocal_k``, the ``dlocal_k``
+    by finite differences of the generated mesh (one coarse build per factor);
+    the skeleton's lengths are exact. So a shape change costs one skinning, not
+    a mesh build.
+    """
+
+    def __init__(self, dims: sk.BodyDimensions, shape: BodyShape, eps: float = 0.05) -> None:
+        self.names = (*FIT_LENGTHS, *FIT_GIRTHS)
+        self.base_dims, self.base_shape = dims, shape
+        self.model = BodyModel(dims, shape, FIT_RESOLUTION)
+        self.local0 = self.model.local_coordinates
+        self.dlocal = np.empty((len(self.names), *self.local0.shape))
+        for k in range(len(self.names)):
+            theta = np.ones(len(self.names))
+            theta[k] += eps
+            d, sh = self.shape_of(theta)
+            other = BodyModel(d, sh, FIT_RESOLUTION)
+            self.dlocal[k] = (other.local_coordinates - self.local0) / eps
+        self.sigma = np.array([FIT_LENGTHS[n][1] if n in FIT_LENGTHS else FIT_GIRTHS[n]
+                               for n in self.names])
+
+    def shape_of(self, theta: F64) -> tuple[sk.BodyDimensions, BodyShape]:
+        changes: dict[str, float] = {}
+        for k, name in enumerate(self.names[:len(FIT_LENGTHS)]):
+            for f in FIT_LENGTHS[name][0]:
+                changes[f] = getattr(self.base_dims, f) * float(theta[k])
+        girths = {name: getattr(self.base_shape, name) * float(theta[len(FIT_LENGTHS) + k])
+                  for k, name in enumerate(FIT_GIRTHS)}
+        return replace(self.base_dims, **changes), replace(self.base_shape, **girths)
+
+    def vertices(self, params: F64, theta: F64, jacobian: bool = False
+                 ) -> tuple[F64, F64 | None]:
+        local = self.local0 + np.tensordot(theta - 1.0, self.dlocal, axes=1)
+        return self.model.skin_linearised(params, self.shape_of(theta)[0], local, jacobian)
+
+
+def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: float,
+              iterations: int = 25, outside_offset: float | None = None,
+              linear: _LinearShape | None = None, prior_scale: float = 0.003,
+              factors: dict[str, float] | None = None) -> ShapeFit:
+    """Fit the pose and the body shape to one hull by Levenberg-Marquardt.
+
+    Fits the 24 pose parameters and the shape factors of :data:`FIT_LENGTHS` and
+    :data:`FIT_GIRTHS` together on a coarse mesh (:data:`FIT_RESOLUTION`) whose
+    vertices are linear in the factors (:class:`_LinearShape`), so no mesh is
+    rebuilt per step. The cost is symmetric -- a model-to-hull distance alone
+    does not see a limb that is too short, since all of its vertices still lie
+    on the hull:
+
+    * every surface vertex to its closest hull voxel, and
+    * every hull voxel to its closest model vertex,
+
+    each a mean of squared distances with Huber weights (3 cm), pairs farther
+    than 12 cm dropped (ghost volume, phantom blobs). The model surface is
+    compared offset outward by half a voxel along its normals (a surface voxel's
+    centre lies about that far outside the surface it stands for). Where the
+    model's surface faces up (normal z > 0.5: head top, shoulders, instep) a
+    hull voxel *outside* it is not counted: no camera looks down, so the hull
+    overestimates there (the head top by ~3 cm at 4 cameras). A Gaussian prior
+    keeps each factor near the table's value (relative standard deviations in
+    the tables, weighted as ``prior_scale`` metres of residual per standard deviation), which
+    decides what the hull does not show (where the elbow lies along a straight arm).
 
     Parameters
     ----------
-    model : BodyModel
-        The table-scaled model.
+    dims : BodyDimensions
+        Starting (table-scaled) lengths, metres.
     params : ndarray, shape (24,)
-        Its fitted first pose.
-    objective : Objective
-        The first frame's objective (for ``model``; its voxel grid is shared).
-    seed : int
-        Seeds the candidates' fits and the scoring sample.
-    steps : tuple of float
-        Relative step of each sweep over the factors (coarse to fine).
-    fit_iterations : int
-        SMD iterations of each candidate's limb stage (twice that over all DOF).
-    min_gain : float
-        Relative drop of the cost a candidate must bring to be kept.
+        Starting pose.
+    voxels : ndarray, shape (M, 3)
+        Surface voxel centres of the hull, world metres.
+    voxel_size : float
+        Voxel edge, metres.
+    iterations : int
+        Levenberg-Marquardt steps.
+    outside_offset : float, optional
+        Outward offset of the model surface, metres; ``voxel_size / 2`` by default.
+    linear : _LinearShape, optional
+        The linearised coarse model of ``dims`` (built when omitted; pass it to
+        re-use it across starts).
+    prior_scale : float
+        Metres of residual one prior standard deviation costs.
+    factors : dict of str to float, optional
+        Starting factors (1 for those not given).
 
     Returns
     -------
-    model : BodyModel
-        The refined model (same vertex indices).
-    params : ndarray, shape (24,)
-        Its pose.
-    cost : float
-        Mean distance of the scoring sample, metres.
+    ShapeFit
     """
-    smd = SMD()
-    rules = SamplingRules({k: 3 * v for k, v in SamplingRules().quotas.items()},
-                          SamplingRules().min_junction_distance)
-    score_ids = DeterministicSampler(model, rules).draw(np.random.default_rng(seed),
-                                                        TORSO_PARTS + LIMB_PARTS)
+    from scipy.spatial import cKDTree
 
-    def fit(candidate: BodyModel) -> tuple[F64, float]:
-        obj = Objective(candidate, objective.voxels, objective.voxel_size,
-                        objective.max_distance, grid=objective.grid)
-        # The same draws for every candidate (common random numbers), so that
-        # they differ by their shape, not by their samples; all 24 DOF first,
-        # since a new leg length moves the pelvis, which a torso-only stage
-        # would not follow.
-        sampler = StochasticSampler(candidate)
-        r = np.random.default_rng(seed)
-        p = smd.minimise(obj, params, ALL_FREE, TORSO_PARTS + LIMB_PARTS, sampler, r,
-                         2 * fit_iterations).params
-        p = smd.minimise(obj, p, LIMB_FREE, LIMB_PARTS, sampler, r, fit_iterations).params
-        return p, obj.cost(p, score_ids)
+    from workers.tracker.limits import constrain
 
-    factors = dict.fromkeys((*SHAPE_LENGTHS, *SHAPE_GIRTHS), 1.0)
-    # One factor at a time, plus legs against spine at constant stature: the
-    # hull's height is measured well, its split between legs and trunk is not,
-    # and single-factor moves cannot trade one for the other.
-    leg_share = (model.dims.thigh + model.dims.shank + model.dims.ankle_height) / model.dims.spine
-    best_model = model
-    best_params, best_cost = fit(model)
-    for step in steps:
-        moves: list[dict[str, float]] = [{name: 1.0 + sign * step}
-                                         for name in factors for sign in (1.0, -1.0)]
-        moves += [{"legs": 1.0 + sign * step, "spine": 1.0 - sign * step * leg_share}
-                  for sign in (1.0, -1.0)]
-        for move in moves:
-            trial = dict(factors)
-            for name, k in move.items():
-                trial[name] *= k
-            candidate = _shaped(model, trial)
-            p, c = fit(candidate)
-            if c < best_cost * (1.0 - min_gain):
-                factors, best_model, best_params, best_cost = trial, candidate, p, c
-    return best_model, best_params, best_cost
+    hull = np.asarray(voxels, dtype=np.float64)
+    if hull.ndim != 2 or hull.shape[1] != 3 or len(hull) < 10:
+        raise ValueError(f"voxels must have shape (M, 3) with M >= 10, got {hull.shape}")
+    if not voxel_size > 0.0:
+        raise ValueError(f"voxel_size must be positive (metres), got {voxel_size}")
+    params = check_params(params)
+    lin = linear or _LinearShape(dims, BodyShape.for_dimensions(dims))
+    model = lin.model
+    offset = voxel_size / 2.0 if outside_offset is None else outside_offset
+    surface = np.flatnonzero(model.surface_mask)
+    hull_tree = cKDTree(hull)
+    n_theta = len(lin.names)
+    n_all = sk.N_PARAMS + n_theta
+    huber, drop, eps = 0.03, 0.12, 1e-4
+
+    def evaluate(p: F64, theta: F64, with_jacobian: bool
+                 ) -> tuple[float, F64 | None, F64 | None]:
+        x_all, jac_pose = lin.vertices(p, theta, with_jacobian)
+        normals = vertex_normals(x_all, model.faces)
+        y = (x_all + offset * normals)[surface]
+        n = normals[surface]
+        # Model to hull.
+        d_a, i_a = hull_tree.query(y, distance_upper_bound=drop)
+        ok_a = np.isfinite(d_a)
+        r_a = y[ok_a] - hull[i_a[ok_a]]
+        up_a = (n[ok_a, 2] > 0.5) & (np.einsum("ij,ij->i", -r_a, n[ok_a]) > 0.0)
+        # Hull to model.
+        d_b, i_b = cKDTree(y).query(hull, distance_upper_bound=drop)
+        ok_b = np.isfinite(d_b)
+        k_b = i_b[ok_b]
+        r_b = y[k_b] - hull[ok_b]
+        up_b = (n[k_b, 2] > 0.5) & (np.einsum("ij,ij->i", -r_b, n[k_b]) > 0.0)
+        rows = [surface[ok_a], surface[k_b]]
+        res = [r_a, r_b]
+        w = []
+        for r, up, count in ((r_a, up_a, len(y)), (r_b, up_b, len(hull))):
+            dist = np.linalg.norm(r, axis=1)
+            wi = np.where(dist < huber, 1.0, huber / np.maximum(dist, 1e-12)) / count
+            wi[up] = 0.0
+            w.append(wi)
+        weights = np.concatenate(w)
+        residual = np.concatenate(res)
+        prior = prior_scale * (theta - 1.0) / lin.sigma
+        cost = float(np.sum(weights * np.einsum("ij,ij->i", residual, residual))
+                     + prior @ prior)
+        if not with_jacobian:
+            return cost, None, None
+        assert jac_pose is not None
+        # Residuals of one vertex share its Jacobian: sum their weights and
+        # weighted residuals per vertex, so the normal equations have one row
+        # block per vertex, not per pair.
+        vid_all = np.concatenate(rows)
+        vid, inverse = np.unique(vid_all, return_inverse=True)
+        w_sum = np.bincount(inverse, weights, minlength=len(vid))
+        wr_sum = np.stack([np.bincount(inverse, weights * residual[:, c], minlength=len(vid))
+                           for c in range(3)], axis=1)
+        J = np.empty((len(vid), 3, n_all))
+        J[:, :, :sk.N_PARAMS] = jac_pose[vid]
+        for k in range(n_theta):
+            t = theta.copy()
+            t[k] += eps
+            xk = lin.vertices(p, t)[0]
+            J[:, :, sk.N_PARAMS + k] = (xk[vid] - x_all[vid]) / eps
+        # einsum, not a BLAS product: multi-threaded BLAS on a busy machine was 30x slower.
+        Jw = (J * np.sqrt(w_sum)[:, None, None]).reshape(-1, n_all)
+        A = np.einsum("na,nb->ab", Jw, Jw)
+        g = np.einsum("nia,ni->a", J, wr_sum)
+        dprior = prior_scale / lin.sigma
+        A[sk.N_PARAMS:, sk.N_PARAMS:] += np.diag(dprior * dprior)
+        g[sk.N_PARAMS:] += dprior * prior
+        return cost, A, g
+
+    p = np.asarray(params, dtype=np.float64).copy()
+    theta = np.ones(n_theta)
+    for k, name in enumerate(lin.names):
+        theta[k] = (factors or {}).get(name, 1.0)
+    mu = 1e-3
+    cost, A, g = evaluate(p, theta, True)
+    for _ in range(iterations):
+        assert A is not None and g is not None
+        H = A + mu * np.diag(np.diag(A) + 1e-9)
+        step = np.linalg.solve(H, -g)
+        p_new = constrain(p + step[:sk.N_PARAMS])
+        theta_new = np.clip(theta + step[sk.N_PARAMS:], 0.6, 1.6)
+        new_cost, _, _ = evaluate(p_new, theta_new, False)
+        if new_cost < cost:
+            p, theta = p_new, theta_new
+            cost, A, g = evaluate(p, theta, True)
+            mu = max(mu / 3.0, 1e-6)
+        else:
+            mu *= 4.0
+            if mu > 1e3:
+                break
+    fitted_dims, fitted_shape = lin.shape_of(theta)
+    factors = dict(zip(lin.names, theta.tolist(), strict=True))
+    return ShapeFit(fitted_dims, fitted_shape, p, cost, factors)
+
+
+#: Starting points of :func:`fit_body` (factors on the table's lengths): the
+#: legs traded against the spine at constant stature, and short hands with
+#: longer forearms at constant reach. Symmetric ICP-like fits stay in the basin
+#: they start in, and these two trades are what a table start gets most wrong.
+START_LEGS: tuple[float, ...] = (1.0, 1.08)
+START_HANDS: tuple[float, ...] = (1.0,)
+
+
+def fit_body(dims: sk.BodyDimensions, poses: list[F64], voxels: Any, voxel_size: float,
+             start_iterations: int = 5, iterations: int = 15) -> ShapeFit:
+    """:func:`fit_shape` from several starts; the lowest cost wins.
+
+    Every pose of ``poses`` (heading candidates) times every start of
+    :data:`START_LEGS` and :data:`START_HANDS` is fitted for
+    ``start_iterations`` steps, and the best one for ``iterations`` more.
+    """
+    linear = _LinearShape(dims, BodyShape.for_dimensions(dims))
+    leg = dims.thigh + dims.shank
+    reach = dims.upper_arm + dims.forearm + dims.hand
+    best: ShapeFit | None = None
+    for p in poses:
+        for legs in START_LEGS:
+            for hands in START_HANDS:
+                arm = 1.0 + (1.0 - hands) * dims.hand / (reach - dims.hand)
+                start = {"thigh": legs, "shank": legs,
+                         "spine": 1.0 - (legs - 1.0) * leg / dims.spine,
+                         "hand": hands, "forearm": arm, "upper_arm": arm}
+                # Longer legs lift the pelvis (the feet stay on the floor).
+                lifted = p.copy()
+                lifted[2] += (legs - 1.0) * leg * math.cos(float(np.linalg.norm(p[sk.L_HIP])))
+                fit = fit_shape(dims, lifted, voxels, voxel_size, start_iterations,
+                                linear=linear, factors=start)
+                if best is None or fit.cost < best.cost:
+                    best = fit
+    assert best is not None
+    return fit_shape(dims, best.params, voxels, voxel_size, iterations, linear=linear,
+                     factors=best.factors)
 
 
 def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
                refine_rounds: int = 3, max_distance: float = 0.15,
-               shape: bool = True) -> Initialisation:
-    """Measure the hull, build the scaled model, and fit the first pose.
+               shape: bool = True, final_smd: bool = False) -> Initialisation:
+    """Measure the hull, fit the body's shape and first pose, build the model.
+
+    Parameters
+    ----------
+    voxels : ndarray, shape (M, 3)
+        Surface voxel centres of the hull, world metres.
+    voxel_size : float
+        Voxel edge, metres.
+    rng : numpy.random.Generator
+        Seeds the SMD stages (``shape=False`` or ``final_smd``).
+    refine_rounds : int
+        Torso-then-limbs SMD rounds of the table-only path.
+    max_distance : float
+        The objective's distance cap, metres (for the returned cost).
+    shape : bool
+        Fit the lengths and girths (:func:`fit_body`); else the table-scaled model.
+    final_smd : bool
+        After the shape fit, one more SMD round on the full mesh (measured to
+        make the 8-camera initialisation worse, 10 -> 16 mm, so off).
 
     Raises
     ------
@@ -401,12 +591,23 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
     """
     m = measure_hull(voxels, voxel_size)
     dims, p0 = initial_pose(m)
-    model = BodyModel(dims)
-    objective = Objective(model, voxels, voxel_size, max_distance)
     candidates = [p0]
     if m.heading_ambiguous:
         flipped = replace(m, heading=m.heading + math.pi, hands=m.hands[::-1], feet=m.feet[::-1])
         candidates.append(initial_pose(flipped)[1])
+    if shape:
+        fit = fit_body(dims, candidates, voxels, voxel_size)
+        model = BodyModel(fit.dims, fit.shape)
+        objective = Objective(model, voxels, voxel_size, max_distance)
+        if final_smd:
+            params, cost = refine(model, fit.params, objective, rng, 1)
+        else:
+            check = StochasticSampler(model).draw(np.random.default_rng(0),
+                                                  TORSO_PARTS + LIMB_PARTS)
+            params, cost = fit.params, objective.cost(fit.params, check)
+        return Initialisation(model, params, cost, m)
+    model = BodyModel(dims)
+    objective = Objective(model, voxels, voxel_size, max_distance)
     best: tuple[F64, float] | None = None
     for p in candidates:
         fitted = refine(model, p, objective, rng, refine_rounds)
@@ -414,31 +615,26 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
             best = fitted
     assert best is not None
     params, cost = best
-    if shape:
-        shaped, p, _ = refine_shape(model, params, objective, seed=int(rng.integers(2**31)))
-        shaped_objective = Objective(shaped, voxels, voxel_size, max_distance,
-                                     grid=objective.grid)
-        p, c = refine(shaped, p, shaped_objective, rng, 1)
-        # Same check sample (vertex ids do not change with the shape): keep the
-        # refined shape only when its final fit is better, so that a pose fit
-        # that fell into a wrong minimum cannot make the initialisation worse.
-        if c < cost:
-            model, params, cost = shaped, p, c
     return Initialisation(model, params, cost, m)
 
 
 __all__ = [
     "ANTHROPOMETRIC_RATIOS",
-    "SHAPE_GIRTHS",
-    "SHAPE_LENGTHS",
+    "FIT_GIRTHS",
+    "FIT_LENGTHS",
+    "FIT_RESOLUTION",
+    "START_HANDS",
+    "START_LEGS",
     "HullMeasurements",
     "Initialisation",
     "NoSpreadPose",
+    "ShapeFit",
     "dimensions_for_height",
+    "fit_body",
+    "fit_shape",
     "initial_pose",
     "initialise",
     "largest_component",
     "measure_hull",
     "refine",
-    "refine_shape",
 ]

@@ -312,6 +312,58 @@ class BodyModel:
         """Analytic Jacobian (N, 3, 24) of the posed vertices ``vertex_ids`` (N,)."""
         return self.skin_with_jacobian(params, vertex_ids)[1]
 
+    @property
+    def local_coordinates(self) -> F64:
+        """(V, 2, 3) each vertex in the frame of each influencing segment at the build pose."""
+        return self._local.copy()
+
+    def skin_linearised(self, params: Any, dims: sk.BodyDimensions, local: Any,
+                        jacobian: bool = False) -> tuple[F64, F64 | None]:
+        """All vertices posed with other segment lengths and local coordinates.
+
+        A shape change without rebuilding the mesh: ``dims`` replaces the
+        skeleton's lengths and ``local`` (V, 2, 3) the vertices' segment-local
+        coordinates (e.g. :attr:`local_coordinates` plus a linear shape
+        correction, see :func:`workers.tracker.init.fit_shape`). The weights,
+        segments and faces are this model's.
+
+        Parameters
+        ----------
+        params : array_like, shape (24,)
+        dims : BodyDimensions
+            Segment lengths, metres.
+        local : array_like, shape (V, 2, 3)
+            Segment-local vertex coordinates, metres.
+        jacobian : bool
+            Also return the Jacobian (V, 3, 24) with respect to ``params``.
+
+        Returns
+        -------
+        points : ndarray, shape (V, 3)
+            World metres.
+        jac : ndarray, shape (V, 3, 24), or None
+        """
+        p = check_params(params)
+        skeleton = skeleton_array(dims)
+        loc = np.ascontiguousarray(local, dtype=np.float64)
+        if loc.shape != self._local.shape:
+            raise ValueError(f"local must have shape {self._local.shape}, got {loc.shape}")
+        if not _kernels.all_finite(loc.reshape(-1)):
+            raise ValueError("local coordinates must be finite (metres)")
+        transforms = np.empty((len(SEGMENTS), 3, 4))
+        axes = np.empty((sk.N_PARAMS, 3))
+        pivots = np.empty((sk.N_PARAMS, 3))
+        _kernels.forward_kinematics(p, skeleton, transforms, axes, pivots)
+        points = np.empty((self.n_vertices, 3))
+        if not jacobian:
+            _kernels.skin(transforms, self._all_ids, self._segments, self._weights, loc, points)
+            return points, None
+        jac = np.empty((self.n_vertices, 3, sk.N_PARAMS))
+        _kernels.skin_jacobian(transforms, axes, pivots, self._seg_params,
+                               self._seg_param_count, self._all_ids, self._segments,
+                               self._weights, loc, points, jac)
+        return points, jac
+
     def normals(self, params: Any) -> F64:
         """Unit outward vertex normals (V, 3) of the posed mesh."""
         return vertex_normals(self.skin(params), self.faces)

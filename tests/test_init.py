@@ -1,0 +1,208 @@
+"""Automatic initialisation (workers/tracker/init.py): sweeps, shape fit, re-initialisation."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from service import skeleton as sk
+from workers.tracker.init import (
+    FIT_RESOLUTION,
+    NoSpreadPose,
+    _LinearShape,
+    dimensions_for_height,
+    fit_shape,
+    initial_pose,
+    initialise,
+    largest_component,
+    measure_hull,
+)
+from workers.tracker.mesh import BodyShape
+from workers.tracker.model import BodyModel
+from workers.tracker.pipeline import FrameTracker, PipelineSettings
+from workers.tracker.tracker import TrackerSettings
+
+VOXEL = 0.02
+LIMB_INDEX = [sk.ALL_JOINTS.index(j) for j in sk.LIMB_JOINTS]
+
+
+@pytest.fixture(scope="module")
+def model() -> BodyModel:
+    return BodyModel()
+
+
+def voxelise(points: np.ndarray, size: float = VOXEL) -> np.ndarray:
+    """Centres (float32) of the voxels of edge ``size`` that contain any of ``points``."""
+    q = np.unique(np.floor(points / size).astype(np.int64), axis=0)
+    return ((q + 0.5) * size).astype(np.float32)
+
+
+def perfect_hull(model: BodyModel, params: np.ndarray) -> np.ndarray:
+    """Surface voxels made of the model's own surface vertices at ``params``."""
+    return voxelise(model.skin(params, np.flatnonzero(model.surface_mask)))
+
+
+def limb_error(model: BodyModel, params: np.ndarray, truth_model: BodyModel,
+               truth: np.ndarray) -> np.ndarray:
+    """Per-limb-joint distance (12,), metres."""
+    return np.linalg.norm(model.joint_array(params)[LIMB_INDEX]
+                          - truth_model.joint_array(truth)[LIMB_INDEX], axis=1)
+
+
+# -- sweeps and the table ------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("height", "heading", "shape"),
+                         [(1.50, 0.3, True), (1.75, 2.2, True), (1.95, -2.6, True),
+                          (1.62, -0.9, True), (1.50, 0.3, False), (1.95, -2.6, False)])
+def test_initialisation_recovers_position_heading_height(height: float, heading: float,
+                                                         shape: bool) -> None:
+    dims = sk.BodyDimensions().scaled(height)
+    subject = BodyModel(dims)
+    truth = sk.spread_arms_params((0.4, -0.3, 0.0), heading, dims=dims)
+    # shape=False: the sweeps, the table and the SMD pose fit only.
+    ini = initialise(perfect_hull(subject, truth), VOXEL, np.random.default_rng(0), shape=shape)
+    m = ini.measurements
+    assert abs(m.height - height) < 0.04
+    dh = (m.heading - heading + math.pi) % (2 * math.pi) - math.pi
+    assert abs(dh) < math.radians(5.0)
+    np.testing.assert_allclose(ini.params[:3], truth[:3], atol=0.03)
+    err = limb_error(ini.model, ini.params, subject, truth)
+    # Perfect hulls: voxels around the surface, not outside it as real hull voxels are,
+    # so the half-voxel offset of the shape fit makes the model ~1 cm thin (measured
+    # 9-15 mm mean, 19-26 max).
+    assert err.mean() < (0.02 if shape else 0.03)
+    if shape:
+        assert ini.model.dims.height == pytest.approx(height, abs=0.03)
+        assert err.max() < 0.04
+
+
+def test_no_spread_pose_is_reported(model: BodyModel) -> None:
+    rest = sk.rest_params()
+    with pytest.raises(NoSpreadPose, match="arm span"):
+        measure_hull(perfect_hull(model, rest), VOXEL)
+    with pytest.raises(NoSpreadPose, match="voxels"):
+        measure_hull(np.zeros((10, 3)), VOXEL)
+
+
+def test_a_phantom_blob_does_not_change_the_measurements(model: BodyModel) -> None:
+    hull = perfect_hull(model, sk.spread_arms_params())
+    clean = measure_hull(hull, VOXEL)
+    # A 10 cm cube of voxels in a corner of the volume, above head height.
+    g = np.arange(5) * VOXEL
+    blob = np.stack(np.meshgrid(g, g, g), axis=-1).reshape(-1, 3) + np.array([1.3, -0.4, 2.2])
+    noisy = measure_hull(np.concatenate([hull, blob.astype(np.float32)]), VOXEL)
+    assert noisy.height == pytest.approx(clean.height)
+    np.testing.assert_allclose(noisy.hands, clean.hands)
+    assert len(largest_component(blob, VOXEL)) == len(blob)
+
+
+def test_anthropometric_dimensions_have_the_height() -> None:
+    for h in (1.5, 1.75, 1.95):
+        d = dimensions_for_height(h)
+        assert d.height == pytest.approx(h)
+        assert d.upper_arm == pytest.approx(0.186 * h)
+
+
+# -- the linearised shape and the shape fit --------------------------------------------------------
+
+def test_linearised_shape_matches_a_rebuilt_mesh() -> None:
+    dims = dimensions_for_height(1.7)
+    lin = _LinearShape(dims, BodyShape.for_dimensions(dims))
+    theta = np.ones(len(lin.names))
+    theta[lin.names.index("thigh")] = 1.06
+    theta[lin.names.index("spine")] = 0.95
+    theta[lin.names.index("leg_girth")] = 1.1
+    params = sk.spread_arms_params((0.2, 0.1, 0.0), 0.4, dims=dims)
+    linear, _ = lin.vertices(params, theta)
+    d, shape = lin.shape_of(theta)
+    rebuilt = BodyModel(d, shape, FIT_RESOLUTION).skin(params)
+    # The mesh is nearly linear in the factors: millimetres for 5-10 % changes.
+    assert np.abs(linear - rebuilt).max() < 0.004
+    # ... and the unchanged shape is exact.
+    base, _ = lin.vertices(params, np.ones(len(lin.names)))
+    np.testing.assert_allclose(base, lin.model.skin(params), atol=1e-12)
+
+
+def test_shape_fit_recovers_a_subject_far_from_the_table() -> None:
+    # Short spine, long legs, long upper arms, short hands and narrow hips (a 1.55 m
+    # subject like the CMU clips'), at the same stature the hull measures.
+    table = dimensions_for_height(1.55)
+    dims = replace(table, spine=table.spine * 0.88, thigh=table.thigh * 1.06,
+                   shank=table.shank * 1.06, upper_arm=table.upper_arm * 1.1,
+                   hand=table.hand * 0.7, hip_half_width=table.hip_half_width * 0.85)
+    dims = replace(dims, neck_to_head=dims.neck_to_head + 1.55 - dims.height)
+    subject = BodyModel(dims)
+    truth = sk.spread_arms_params((0.3, -0.2, 0.0), 1.1, dims=dims)
+    hull = perfect_hull(subject, truth)
+    before = initialise(hull, VOXEL, np.random.default_rng(0), shape=False)
+    after = initialise(hull, VOXEL, np.random.default_rng(0), shape=True)
+    err_before = limb_error(before.model, before.params, subject, truth)
+    err_after = limb_error(after.model, after.params, subject, truth)
+    assert err_after.mean() < 0.7 * err_before.mean()
+    assert err_after.mean() < 0.025
+    # Hips and knees follow the spine and legs (the elbow along a straight arm
+    # stays a guess: the spread pose does not show it).
+    legs = [sk.LIMB_JOINTS.index(j) for j in ("l_hip", "r_hip", "l_knee", "r_knee")]
+    assert err_after[legs].max() < 0.5 * err_before[legs].min()
+    assert abs(after.model.dims.spine - dims.spine) < 0.5 * abs(table.spine - dims.spine)
+    leg = after.model.dims.thigh + after.model.dims.shank
+    assert abs(leg - dims.thigh - dims.shank) < 0.5 * abs(table.thigh + table.shank
+                                                          - dims.thigh - dims.shank)
+    # The head top is not fitted from above (see fit_shape): up to 3 cm short.
+    assert after.model.dims.height == pytest.approx(1.55, abs=0.03)
+    # Vertex indices and faces do not change with the shape.
+    assert after.model.n_vertices == before.model.n_vertices
+
+
+# -- re-initialisation after a lost track ------------------------------------------------------
+
+def test_reinitialises_after_the_subject_vanishes_and_comes_back_elsewhere(
+        model: BodyModel) -> None:
+    dims = model.dims
+    first = sk.spread_arms_params((0.0, 0.0, 0.0), 0.2, dims=dims)
+    second = sk.spread_arms_params((0.9, -0.6, 0.0), 2.4, dims=dims)
+    settings = PipelineSettings(colour=False, reinit_after=3, refine_shape=False,
+                                tracker=TrackerSettings(smoothing_width=1))
+    frames = FrameTracker(settings, VOXEL)
+    empty = np.zeros((0, 3), np.float32)
+    hulls = [perfect_hull(model, first)] * 3 + [empty] * 5 + [perfect_hull(model, second)] * 6
+    out = []
+    for i, hull in enumerate(hulls):
+        out += frames.push(i, i, hull)
+    out += frames.flush()
+    results = {f.result.frame: f.result for f in out}
+    assert not any(results[i].lost for i in range(3))
+    assert all(results[i].lost for i in range(3, 8))
+    # Back in the spread pose at another place and heading: found again within
+    # reinit_after frames, then tracked near the truth.
+    recovered = [i for i in range(8, 14) if not results[i].lost]
+    assert recovered and recovered[0] <= 8 + settings.reinit_after
+    last = results[13]
+    assert not last.lost
+    assert frames.model is not None
+    assert limb_error(frames.model, last.params, model, second).mean() < 0.03
+    dh = (last.params[5] - second[5] + math.pi) % (2 * math.pi) - math.pi
+    assert abs(dh) < math.radians(10.0)
+
+
+def test_initial_pose_is_a_spread_pose_on_the_floor(model: BodyModel) -> None:
+    truth = sk.spread_arms_params((0.2, 0.3, 0.0), -1.0)
+    m = measure_hull(perfect_hull(model, truth), VOXEL)
+    dims, p = initial_pose(m)
+    feet = BodyModel(dims, resolution=None).joint_array(p)[[sk.ALL_JOINTS.index("l_ankle"),
+                                                            sk.ALL_JOINTS.index("r_ankle")]]
+    np.testing.assert_allclose(feet[:, 2], dims.ankle_height, atol=0.03)
+
+
+def test_fit_shape_rejects_malformed_input() -> None:
+    dims = dimensions_for_height(1.7)
+    params = sk.spread_arms_params(dims=dims)
+    with pytest.raises(ValueError, match="voxels"):
+        fit_shape(dims, params, np.zeros((50, 2)), VOXEL)
+    with pytest.raises(ValueError, match="voxel_size"):
+        fit_shape(dims, params, np.zeros((50, 3)), 0.0)
+    with pytest.raises(ValueError, match="params"):
+        fit_shape(dims, np.zeros(5), np.zeros((50, 3)), VOXEL)
