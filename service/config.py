@@ -70,6 +70,8 @@ class VolumeConfig:
     max: tuple[float, float, float] | None = None
     resolution: int = 128
     footprint: str = "cross"
+    fov: str = "ignore"
+    min_views: int = 0
 
 
 @dataclass(frozen=True)
@@ -340,8 +342,14 @@ def parse_config(data: Mapping[str, Any], source: str, base: Path,
     if vmin is not None and vmax is not None and not all(a < b for a, b in zip(vmin, vmax,
                                                                                strict=True)):
         raise v.error("max", "must be greater than min on every axis")
+    fov = v.get("fov", str, "ignore")
+    if fov not in ("ignore", "carve"):
+        raise v.error("fov", f"{fov!r} is not one of ignore, carve")
+    min_views = v.get("min_views", int, 0)
+    if min_views < 0:
+        raise v.error("min_views", f"{min_views} must be >= 0 (0: min(4, cameras))")
     volume = VolumeConfig(vmin, vmax, v.positive("resolution", int, 128, 7),
-                          v.get("footprint", str, "cross"))
+                          v.get("footprint", str, "cross"), fov, min_views)
     v.done()
     if volume.min is None and mode == "live":
         raise InputError(f"{source}: [volume].min", "live mode needs the working volume")

@@ -93,6 +93,8 @@ def _first_camera_keys(path: Path, upto: int) -> set[str]:
      "must exceed heartbeat_s"),
     ("[volume]\nmin = [0, 0, 0]\nmax = [1, 1]", "[volume].max", "three numbers"),
     ("[volume]\nmin = [0, 0, 0]\nmax = [1, -1, 1]", "[volume].max", "greater than min"),
+    ('[volume]\nfov = "crop"', "[volume].fov", "not one of ignore, carve"),
+    ("[volume]\nmin_views = -1", "[volume].min_views", "must be >= 0"),
     ('[rerun]\nsink = "nonsense"', "[rerun].sink", ""),
     ("tracker = 3", "tracker", "must be a table"),
     ("colour = true", "colour", "unknown field"),

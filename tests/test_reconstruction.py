@@ -605,3 +605,12 @@ def test_bench_reconstruction_prints_json_lines(tmp_path: Path,
     assert timing["views"] == 2 and timing["grid"] == 16 and timing["naive_agrees"] is True
     assert timing["total_ms"] >= timing["reconstruct_ms"] > 0
     assert quality["bench"] == "hull_quality" and 0.0 < quality["inside_fraction"] <= 1.0
+
+
+def test_hull_min_views_defaults_to_four_views_or_every_camera() -> None:
+    from workers.reconstruction import hull_min_views
+
+    assert [hull_min_views(0, n) for n in (2, 4, 8, 16)] == [2, 4, 4, 4]
+    assert hull_min_views(6, 8) == 6
+    with pytest.raises(ValueError, match="min_views"):
+        hull_min_views(-1, 8)

@@ -11,7 +11,7 @@ Pure algorithms: no ZeroMQ, no Rerun, no configuration files.
 """
 
 from workers.reconstruction.grid import VoxelGrid
-from workers.reconstruction.hull import HullReconstructor, Surface, surface_mask
+from workers.reconstruction.hull import HullReconstructor, Surface, hull_min_views, surface_mask
 from workers.reconstruction.lut import CameraLUT, Footprint, RigLUT, build_rig_lut
 from workers.reconstruction.texture import SurfaceTexturer, Texture
 
@@ -25,5 +25,6 @@ __all__ = [
     "Texture",
     "VoxelGrid",
     "build_rig_lut",
+    "hull_min_views",
     "surface_mask",
 ]

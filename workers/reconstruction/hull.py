@@ -485,6 +485,17 @@ class HullReconstructor:
         self._recount_occupancy_from_bits()
 
 
+def hull_min_views(min_views: int, n_cameras: int) -> int:
+    """``min_views`` for ``fov="ignore"``: the given count, or ``min(4, n_cameras)`` for 0.
+
+    Four views bound a voxel from all sides in a ring rig; with four or fewer cameras the
+    result is every camera, i.e. the same hull as ``fov="carve"``.
+    """
+    if min_views < 0:
+        raise ValueError(f"min_views must be >= 0, got {min_views}")
+    return min(4, n_cameras) if min_views == 0 else min_views
+
+
 def _padded(n: int) -> int:
     return (n + 7) // 8 * 8
 

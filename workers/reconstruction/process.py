@@ -148,7 +148,7 @@ class MaskSets:
 def main(config: ServiceConfig, args: argparse.Namespace) -> int:
     """Run the reconstructor."""
     from service.calibration import Rig
-    from workers.reconstruction import HullReconstructor, SurfaceTexturer, VoxelGrid
+    from workers.reconstruction import HullReconstructor, SurfaceTexturer, VoxelGrid, hull_min_views
 
     live = config.live
     hwm = config.transport.hwm_live if live else config.transport.hwm_fast
@@ -175,7 +175,9 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         names = config.camera_names
         assert config.volume.min is not None and config.volume.max is not None
         grid = VoxelGrid(config.volume.min, config.volume.max, config.volume.resolution)
-        hull = HullReconstructor.for_rig(rig, grid, config.volume.footprint)
+        hull = HullReconstructor.for_rig(
+            rig, grid, config.volume.footprint, fov=config.volume.fov,
+            min_views=hull_min_views(config.volume.min_views, len(rig)))
         texturer = SurfaceTexturer(rig, grid) if config.tracker.colour else None
         # Compile the kernels before the first frame (empty masks leave the hull as it is).
         empty = {n: np.zeros((rig[n].size[1], rig[n].size[0]), np.uint8) for n in names}

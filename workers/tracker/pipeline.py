@@ -41,7 +41,7 @@ import numpy as np
 from service.poses import pose_record
 from service.skeleton import BodyDimensions
 from service.take import Take
-from workers.reconstruction import HullReconstructor, SurfaceTexturer
+from workers.reconstruction import HullReconstructor, SurfaceTexturer, hull_min_views
 from workers.reconstruction import VoxelGrid as ReconstructionGrid
 from workers.segmentation import BackgroundModel, CollinearitySegmenter
 from workers.tracker.colour import ColourModel, ColourSettings
@@ -72,6 +72,12 @@ class PipelineSettings:
         Voxels along the working volume's longest axis.
     footprint : str
         Pixels a voxel covers in the hull tables (see workers.reconstruction.lut).
+    fov : {"ignore", "carve"}
+        What a camera says of voxels outside its view (workers.reconstruction.hull):
+        ``ignore`` (default) lets the cameras that see a voxel decide, when at least
+        ``min_views`` do; ``carve`` empties every voxel some camera cannot see.
+    min_views : int
+        For ``fov="ignore"``: fewest cameras that must see a voxel; 0 = ``min(4, cameras)``.
     colour : bool
         Use the colour models (section 4.4).
     tracker : TrackerSettings
@@ -92,6 +98,11 @@ class PipelineSettings:
     # body inside the hull but makes it fatter, and on `turn` (4 cameras, 320x240) the
     # tracker fits the tighter hull better (32 vs 38 mm mean limb-joint error).
     footprint: str = "cross"
+    # A wide volume is not seen whole by every camera: carving what one camera cannot see
+    # cut the feet off the 8-camera CMU hulls (17-25 cm above the floor). With 4 views
+    # min_views = 4 is the same hull as carving.
+    fov: str = "ignore"
+    min_views: int = 0
     colour: bool = True
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     colour_settings: ColourSettings = field(default_factory=ColourSettings)
@@ -460,7 +471,9 @@ class TakePipeline:
                                                                    name=cam))
             for cam in take.camera_names
         }
-        self.hull = HullReconstructor.for_rig(take.rig, self.grid, s.footprint)
+        self.hull = HullReconstructor.for_rig(take.rig, self.grid, s.footprint, fov=s.fov,
+                                              min_views=hull_min_views(s.min_views,
+                                                                       len(take.rig)))
         self.texturer = SurfaceTexturer(take.rig, self.grid) if s.colour else None
         self.frames = FrameTracker(s, self.voxel_size)
 

@@ -91,6 +91,7 @@ def pipeline_settings(config: ServiceConfig) -> PipelineSettings:
     t = config.tracker
     return PipelineSettings(
         resolution=config.volume.resolution, footprint=config.volume.footprint,
+        fov=config.volume.fov, min_views=config.volume.min_views,
         colour=t.colour, seed=t.seed, init_frames=t.init_frames, reinit_after=t.reinit_after,
         tracker=TrackerSettings(optimizer=t.optimizer, sampling=t.sampling,
                                 smoothing_width=t.live_smoothing if config.live
