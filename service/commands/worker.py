@@ -30,6 +30,16 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Load the config and run the role's main loop; returns the exit status."""
     import importlib
+    import os
+    import sys
+
+    # One thread of linear algebra per process: the processes are the parallelism, and
+    # six processes each with a BLAS thread pool oversubscribe a 2-core machine (a small
+    # matrix product took 89 ms instead of 3 ms under load). Set before numpy loads;
+    # an explicit setting in the environment wins.
+    if "numpy" not in sys.modules:
+        for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(name, "1")
 
     from service.config import load_config
 
