@@ -99,6 +99,53 @@ def test_smd_adapts_step_sizes_upwards_on_a_consistent_gradient() -> None:
     assert b.cost < a.cost
 
 
+class _Scaled:
+    """``factor`` times another objective (its gradient scaled alike)."""
+
+    max_distance = 1.0
+
+    def __init__(self, inner: _Quadratic, factor: np.ndarray) -> None:
+        self.inner = inner
+        self.factor = factor
+
+    def evaluate(self, params: np.ndarray, vertex_ids: np.ndarray) -> _Eval:
+        ev = self.inner.evaluate(params, vertex_ids)
+        return _Eval(ev.cost, ev.gradient * self.factor, ev.rows, ev.distances,
+                     ev.voxel_index, ev.vertex_ids)
+
+
+def _run(smd: SMD, problem: object, start: np.ndarray, iterations: int) -> np.ndarray:
+    """The parameters after ``iterations`` of ``smd`` on a stand-in objective."""
+    rng = np.random.default_rng(0)
+    res = smd.minimise(problem, start, ALL_FREE, (), _NoSampler(), rng,  # type: ignore[arg-type]
+                       iterations)
+    return res.params
+
+
+def test_step_scale_equals_scaling_the_gradient() -> None:
+    # The all-parts stage's torso steps: SMD with step_scale r on F is SMD on r * grad F.
+    problem, start = _quadratic_problem()
+    scale = np.where(np.arange(24) < 6, 0.2, 1.0)
+    scaled = _run(SMD(step_scale=scale), problem, start, 25)
+    reference = _run(SMD(), _Scaled(problem, scale), start, 25)
+    np.testing.assert_allclose(scaled, reference, rtol=1e-12, atol=1e-14)
+    assert not np.allclose(scaled, _run(SMD(), problem, start, 25))
+    with pytest.raises(ValueError, match="step_scale"):
+        SMD(step_scale=np.zeros(24))
+
+
+def test_the_result_averages_the_last_iterates() -> None:
+    problem, start = _quadratic_problem()
+    n, k = 12, 4
+    plain = SMD(SMDSettings(average_last=1))
+    iterates = [_run(plain, problem, start, i) for i in range(n - k + 1, n + 1)]
+    averaged = _run(SMD(SMDSettings(average_last=k)), problem, start, n)
+    np.testing.assert_allclose(averaged, np.mean(iterates, axis=0), rtol=1e-12, atol=1e-15)
+    assert not np.allclose(averaged, iterates[-1])
+    with pytest.raises(ValueError, match="average_last"):
+        SMDSettings(average_last=0)
+
+
 def test_constrained_gradient_reproduces_the_projected_step() -> None:
     rng = np.random.default_rng(3)
     for _ in range(20):

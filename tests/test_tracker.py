@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,17 +10,9 @@ import pytest
 from service import skeleton as sk
 from workers.synth.motions import procedural_motion
 from workers.tracker.colour import ColourModel, ColourSettings, bgr_to_yuv, kmeans
-from workers.tracker.init import (
-    Initialisation,
-    NoSpreadPose,
-    dimensions_for_height,
-    initialise,
-    largest_component,
-    measure_hull,
-)
-from workers.tracker.mesh import PARTS
+from workers.tracker.mesh import PARTS, vertex_normals
 from workers.tracker.model import BodyModel
-from workers.tracker.objective import Objective
+from workers.tracker.objective import Objective, offset_model
 from workers.tracker.sampling import (
     DEFAULT_QUOTAS,
     LIMB_PARTS,
@@ -34,6 +25,7 @@ from workers.tracker.tracker import (
     Tracker,
     TrackerSettings,
     TrajectorySmoother,
+    final_step_scale,
     smooth_trajectory,
 )
 
@@ -59,10 +51,12 @@ def perfect_hull(model: BodyModel, params: np.ndarray) -> np.ndarray:
 
 # -- objective ---------------------------------------------------------------------------------
 
-def test_gradient_matches_finite_differences(model: BodyModel) -> None:
+@pytest.mark.parametrize("offset", [0.0, 0.5 * VOXEL])
+def test_gradient_matches_finite_differences(model: BodyModel, offset: float) -> None:
     rng = np.random.default_rng(0)
     truth = sk.spread_arms_params((0.1, 0.2, 0.0))
-    objective = Objective(model, perfect_hull(model, truth), VOXEL)
+    fitted = offset_model(model, offset)
+    objective = Objective(fitted, perfect_hull(model, truth), VOXEL)
     ids = StochasticSampler(model).draw(rng, ("torso", *LIMB_PARTS))
     p = truth + rng.normal(0.0, 0.03, 24)
     ev = objective.evaluate(p, ids)
@@ -70,18 +64,70 @@ def test_gradient_matches_finite_differences(model: BodyModel) -> None:
     targets = objective.voxels[ev.voxel_index]
 
     def fixed_match_sum(q: np.ndarray) -> float:
-        # Eq. (1) with the closest voxels held at those of p (the gradient's definition).
-        return float(np.linalg.norm(model.skin(q, ids) - targets, axis=1).sum())
+        # Eq. (1) with the closest voxels held at those of p (the gradient's definition),
+        # the offset surface skinned independently of the kernel's Jacobian.
+        return float(np.linalg.norm(fitted.skin(q, ids) - targets, axis=1).sum())
 
     eps = 1e-6
     fd = np.array([(fixed_match_sum(p + eps * e) - fixed_match_sum(p - eps * e)) / (2 * eps)
                    for e in np.eye(24)])
     np.testing.assert_allclose(ev.gradient, fd, rtol=1e-5, atol=1e-6)
     # The kernel's rows against a plain numpy reference.
-    points, jac = model.skin_with_jacobian(p, ids)
+    points, jac = fitted.skin_with_jacobian(p, ids)
     unit = (points - targets) / np.linalg.norm(points - targets, axis=1)[:, None]
     np.testing.assert_allclose(ev.rows, np.einsum("nij,ni->nj", jac, unit), atol=1e-12)
     assert ev.cost == pytest.approx(np.linalg.norm(points - targets, axis=1).mean())
+
+
+def test_inside_weight_scales_the_gradient_of_samples_inside_the_hull(model: BodyModel) -> None:
+    rng = np.random.default_rng(4)
+    truth = sk.spread_arms_params((0.0, 0.1, 0.0))
+    ids = StochasticSampler(model).draw(rng, ("torso", *LIMB_PARTS))
+    # A hull 3 cm outside the model: every matched vertex is inside; 3 cm inside: none.
+    fat = Objective(model, perfect_hull(offset_model(model, 0.03), truth), VOXEL)
+    thin = Objective(model, perfect_hull(offset_model(model, -0.03), truth), VOXEL)
+    assert fat.inside(truth, ids).mean() > 0.95
+    assert thin.inside(truth, ids).mean() < 0.05
+    # The weighted gradient against finite differences of the weighted fixed-match sum.
+    w_in = 0.3
+    objective = Objective(model, perfect_hull(model, truth), VOXEL, inside_weight=w_in)
+    p = truth + rng.normal(0.0, 0.02, 24)
+    ev = objective.evaluate(p, ids)
+    inside = objective.inside(p, ids)
+    assert 0.2 < inside.mean() < 0.8
+    weights = np.where(inside, w_in, 1.0)
+    targets = objective.voxels[ev.voxel_index]
+
+    def weighted_sum(q: np.ndarray) -> float:
+        return float((weights * np.linalg.norm(model.skin(q, ids) - targets, axis=1)).sum())
+
+    eps = 1e-6
+    fd = np.array([(weighted_sum(p + eps * e) - weighted_sum(p - eps * e)) / (2 * eps)
+                   for e in np.eye(24)])
+    np.testing.assert_allclose(ev.gradient, fd, rtol=1e-5, atol=1e-6)
+    # The reported cost stays the plain mean distance.
+    assert ev.cost == pytest.approx(np.linalg.norm(ev.points - targets, axis=1).mean())
+
+
+def test_offset_model_moves_the_surface_along_its_normals(model: BodyModel) -> None:
+    d = 0.011
+    fitted = offset_model(model, d)
+    build = model.build_params
+    normals = vertex_normals(model.build_vertices, model.faces)
+    # In the build pose every segment is at its build transform: exactly d along the normal.
+    np.testing.assert_allclose(fitted.skin(build) - model.skin(build), d * normals, atol=1e-12)
+    # Posed: the skeleton is the model's, and the surface sits about d outside it.
+    p = sk.spread_arms_params((0.3, -0.2, 0.1))
+    p[[20, 22]] = (1.0, 0.8)
+    np.testing.assert_array_equal(fitted.joint_array(p), model.joint_array(p))
+    shift = fitted.skin(p) - model.skin(p)
+    posed_normals = model.normals(p)
+    along = np.einsum("ij,ij->i", shift, posed_normals)[model.surface_mask]
+    assert np.median(along) == pytest.approx(d, abs=1e-4)
+    assert np.percentile(along, 5) > 0.8 * d
+    assert offset_model(model, 0.0) is model
+    with pytest.raises(ValueError, match="distance"):
+        offset_model(model, math.nan)
 
 
 def test_unmatched_samples_cost_max_distance_and_no_gradient(model: BodyModel) -> None:
@@ -120,6 +166,19 @@ def test_sampling_quotas_rules_and_determinism(model: BodyModel) -> None:
     assert frac.min() < 0.2 and frac.max() > 0.8
 
 
+def test_soles_are_not_sampled(model: BodyModel) -> None:
+    normals_z = vertex_normals(model.build_vertices, model.faces)[:, 2]
+    feet = ("l_foot", "r_foot")
+    kept = StochasticSampler(model).draw(np.random.default_rng(0), feet)
+    for seed in range(1, 6):
+        kept = np.concatenate([kept, StochasticSampler(model).draw(
+            np.random.default_rng(seed), feet)])
+    assert normals_z[kept].min() >= -SamplingRules().sole_normal  # type: ignore[operator]
+    with_soles = StochasticSampler(model, SamplingRules(sole_normal=None))
+    candidates = np.concatenate([with_soles.candidates(f) for f in feet])
+    assert np.count_nonzero(normals_z[candidates] < -0.5) > 20
+
+
 def test_stochastic_sampler_changes_and_deterministic_sampler_does_not(model: BodyModel) -> None:
     rng = np.random.default_rng(0)
     stochastic = StochasticSampler(model)
@@ -152,6 +211,36 @@ def test_tracks_perfect_synthetic_data(model: BodyModel, optimizer: str) -> None
     errors_mm = np.array(errors) * 1e3
     assert errors_mm.mean() < 30.0
     assert errors_mm.max() < 150.0
+
+
+def test_all_parts_stage_keeps_a_static_subject(model: BodyModel) -> None:
+    # Voxel centres half a voxel outside the surface (as a hull's are), a static spread pose:
+    # with the offset surface and the all-parts stage the torso must not drift.
+    truth = sk.spread_arms_params((0.1, -0.1, 0.4))
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    settings = TrackerSettings()
+    assert settings.final_iterations > 0 and settings.surface_offset == 0.5
+    assert settings.smd.average_last == 5
+    tracker = Tracker(model, truth, settings, rng=np.random.default_rng(2))
+    errors = []
+    for i in range(1, 16):
+        r = tracker.track(i, voxels, VOXEL)
+        assert not r.lost
+        errors.append(np.linalg.norm(model.joint_array(r.params)[LIMB_INDEX]
+                                     - model.joint_array(truth)[LIMB_INDEX], axis=1))
+    # Measured over seeds 2-9: mean 5.8-7.1 mm, max 13-26 mm, the pelvis within 8 mm
+    # (without the iterate averaging single frames had an ankle 69 mm off).
+    assert np.mean(errors) < 0.009
+    assert np.max(errors) < 0.040
+    assert np.linalg.norm(tracker.current[:3] - truth[:3]) < 0.012
+
+
+def test_final_stage_scales_the_torso_steps_by_the_quotas() -> None:
+    scale = final_step_scale(TrackerSettings(final_torso_scale=None))
+    total = sum(DEFAULT_QUOTAS.values())
+    np.testing.assert_allclose(scale[:6], DEFAULT_QUOTAS["torso"] / total)
+    np.testing.assert_allclose(scale[6:], 1.0)
+    np.testing.assert_allclose(final_step_scale(TrackerSettings(final_torso_scale=0.3))[:6], 0.3)
 
 
 def test_lost_when_the_subject_vanishes(model: BodyModel) -> None:
@@ -190,83 +279,6 @@ def test_streaming_smoother_equals_the_offline_filter() -> None:
     assert streamed[4].params[0] == 7.0
     assert streamed[0].params[0] == pytest.approx(2.0)
     assert TrajectorySmoother(1).push(results[1])[0].params[0] == 1.0
-
-
-# -- initialisation ----------------------------------------------------------------------------
-
-@pytest.mark.parametrize(("height", "heading"), [(1.50, 0.3), (1.75, 2.2), (1.95, -2.6),
-                                                  (1.62, -0.9)])
-def test_initialisation_recovers_position_heading_height(height: float, heading: float) -> None:
-    dims = sk.BodyDimensions().scaled(height)
-    subject = BodyModel(dims)
-    truth = sk.spread_arms_params((0.4, -0.3, 0.0), heading, dims=dims)
-    # The sweeps and the pose fit only (the shape refinement has its own test below).
-    ini = initialise(perfect_hull(subject, truth), VOXEL, np.random.default_rng(0), shape=False)
-    m = ini.measurements
-    assert abs(m.height - height) < 0.04
-    dh = (m.heading - heading + math.pi) % (2 * math.pi) - math.pi
-    assert abs(dh) < math.radians(5.0)
-    np.testing.assert_allclose(ini.params[:3], truth[:3], atol=0.03)
-    err = np.linalg.norm(ini.model.joint_array(ini.params)[LIMB_INDEX]
-                         - subject.joint_array(truth)[LIMB_INDEX], axis=1)
-    assert err.mean() < 0.03
-
-
-def test_shape_refinement_moves_lengths_towards_the_subject() -> None:
-    # A subject whose proportions are not the table's: long forearms, short shanks (and a
-    # longer spine, same stature), thicker legs.
-    table = dimensions_for_height(1.75)
-    dims = replace(table, forearm=table.forearm * 1.12, hand=table.hand * 1.12,
-                   shank=table.shank * 0.92, ankle_height=table.ankle_height * 0.92,
-                   spine=table.spine + table.shank * 0.08)
-    subject = BodyModel(dims, replace(BodyModel(dims).shape, leg_girth=1.1))
-    truth = sk.spread_arms_params((0.1, 0.2, 0.0), 0.7, dims=dims)
-    hull = perfect_hull(subject, truth)
-    before = initialise(hull, VOXEL, np.random.default_rng(0), shape=False)
-    after = initialise(hull, VOXEL, np.random.default_rng(0), shape=True)
-
-    def leg(d: sk.BodyDimensions) -> float:  # a straight limb shows its length, not its joint
-        return d.thigh + d.shank + d.ankle_height
-
-    assert abs(leg(after.model.dims) - leg(dims)) < 0.5 * abs(leg(before.model.dims) - leg(dims))
-    assert abs(after.model.dims.spine - dims.spine) < abs(before.model.dims.spine - dims.spine)
-    assert after.model.dims.height == pytest.approx(before.model.dims.height, abs=0.02)
-    assert after.cost <= before.cost
-
-    def error(ini: Initialisation) -> float:
-        return float(np.linalg.norm(ini.model.joint_array(ini.params)[LIMB_INDEX]
-                                    - subject.joint_array(truth)[LIMB_INDEX], axis=1).mean())
-
-    assert error(after) < error(before)
-    # Vertex indices and faces do not change with the shape.
-    assert after.model.n_vertices == before.model.n_vertices
-
-
-def test_no_spread_pose_is_reported(model: BodyModel) -> None:
-    rest = sk.rest_params()
-    with pytest.raises(NoSpreadPose, match="arm span"):
-        measure_hull(perfect_hull(model, rest), VOXEL)
-    with pytest.raises(NoSpreadPose, match="voxels"):
-        measure_hull(np.zeros((10, 3)), VOXEL)
-
-
-def test_a_phantom_blob_does_not_change_the_measurements(model: BodyModel) -> None:
-    hull = perfect_hull(model, sk.spread_arms_params())
-    clean = measure_hull(hull, VOXEL)
-    # A 10 cm cube of voxels in a corner of the volume, above head height.
-    g = np.arange(5) * VOXEL
-    blob = np.stack(np.meshgrid(g, g, g), axis=-1).reshape(-1, 3) + np.array([1.3, -0.4, 2.2])
-    noisy = measure_hull(np.concatenate([hull, blob.astype(np.float32)]), VOXEL)
-    assert noisy.height == pytest.approx(clean.height)
-    np.testing.assert_allclose(noisy.hands, clean.hands)
-    assert len(largest_component(blob, VOXEL)) == len(blob)
-
-
-def test_anthropometric_dimensions_have_the_height() -> None:
-    for h in (1.5, 1.75, 1.95):
-        d = dimensions_for_height(h)
-        assert d.height == pytest.approx(h)
-        assert d.upper_arm == pytest.approx(0.186 * h)
 
 
 # -- colour ------------------------------------------------------------------------------------

@@ -4,7 +4,8 @@ Every take is synthesised (320x240, seed 0, cached under
 ``$HULLTRACK_EXPERIMENTS``) and run through the one-process pipeline with the
 default settings (SMD, stochastic sampling, colour on, shape refinement on);
 per take the limb-joint error (mean, median, p95, max over the 12 limb joints
-and the tracked frames), the frames flagged lost and the median tracking
+and the tracked frames; with several seeds the mean over the seeds, but the
+max of the worst seed), the frames flagged lost and the median tracking
 milliseconds per frame (one core; only meaningful when nothing else runs).
 BVH clips come from ``../shared/mocap`` (skipped when absent); their takes
 start with 2 s of the spread-arms pose blended in by ``hulltrack synth``.
@@ -62,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                      "--size", "320x240")
         rows = [run_take(take, seed=seed).summary() for seed in range(args.seeds)]
         s = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        # The bound is on any frame: the worst seed's maximum, not the mean of them.
+        s["max"] = float(np.max([r["max"] for r in rows]))
         print(f"| {name} | {n} | {fmt(s['mean'])} | {fmt(s['median'])} | {fmt(s['p95'])} "
               f"| {fmt(s['max'], 0)} | {s['lost']:.0f} | {fmt(s['track_ms'])} |", flush=True)
     return 0

@@ -8,12 +8,13 @@ from numba import njit
 
 @njit(cache=True)
 def distance_rows(points: np.ndarray, jac: np.ndarray, voxels: np.ndarray, index: np.ndarray,
-                  distance: np.ndarray, max_distance: float, tiny: float, rows: np.ndarray,
-                  gradient: np.ndarray) -> float:
-    """Per-sample rows ``J_n^T u_n`` (N, 24), their sum (24,), and the mean cost.
+                  distance: np.ndarray, max_distance: float, tiny: float, weights: np.ndarray,
+                  rows: np.ndarray, gradient: np.ndarray) -> float:
+    """Per-sample rows ``J_n^T u_n`` (N, 24), their weighted sum (24,), and the mean cost.
 
     Unmatched samples (index < 0) get zero rows and cost ``max_distance``;
-    samples closer than ``tiny`` get zero rows (no direction).
+    samples closer than ``tiny`` get zero rows (no direction). The gradient is
+    ``sum_n weights[n] * rows[n]``; the cost is the unweighted mean distance.
     """
     n = points.shape[0]
     n_params = jac.shape[2]
@@ -39,5 +40,5 @@ def distance_rows(points: np.ndarray, jac: np.ndarray, voxels: np.ndarray, index
         for j in range(n_params):
             r = ux * jac[i, 0, j] + uy * jac[i, 1, j] + uz * jac[i, 2, j]
             rows[i, j] = r
-            gradient[j] += r
+            gradient[j] += weights[i] * r
     return total / n if n > 0 else 0.0

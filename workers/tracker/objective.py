@@ -24,11 +24,35 @@ they add ``max_distance`` to the cost and nothing to the gradient, so missing
 data neither drags the model nor hides in the cost; the fraction matched is
 the sample's *coverage*, one of the lost-track tests.
 
+Offset surface
+--------------
+A surface voxel's centre lies about half a voxel outside the body it was
+carved around (the visual hull contains the body, and a voxel is occupied when
+its footprint touches every silhouette). Fitting the model's own surface to
+those centres therefore pulls thin parts outwards and lets the whole body slide
+along its poorly constrained directions. :func:`offset_model` returns the model
+whose every vertex is pushed ``distance`` outwards along its build-pose normal
+*before* the skinning (the normal is carried by each influencing segment like
+the vertex itself), so the offset surface is the one compared with the voxel
+centres while the skeleton, the vertex ids and the joints stay those of the
+model. Its Jacobian is the skinning Jacobian of the displaced vertices, exact.
+
+Inside weight
+-------------
+The visual hull contains the body, so a model vertex outside the hull's
+surface is surely misplaced, while one inside it may just lie under ghost
+volume (the hull's overestimated top, arms bridged to the torso with few
+cameras). With ``inside_weight`` < 1 the gradient weighs the samples whose
+closest voxel lies outward of them (``(v_n - t_n) . n_n > 0``, ``n_n`` the
+vertex's posed normal) by that factor (the sign held fixed like the match);
+the reported cost stays the plain mean distance.
+
 Frames and units: world metres (Z up); parameters in metres and radians.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +61,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from workers.tracker import _objective_kernels
+from workers.tracker.mesh import vertex_normals
 from workers.tracker.model import BodyModel
 from workers.tracker.nearest import VoxelGrid
 
@@ -123,11 +148,17 @@ class Objective:
         Restrict each vertex's candidates to voxels of a compatible colour.
     grid : VoxelGrid, optional
         A prebuilt hash over ``voxels`` (to share it between objectives).
+    inside_weight : float
+        Gradient weight of samples lying inside the hull surface (module docstring).
+    normals : ndarray, shape (V, 2, 3), optional
+        The vertices' build-pose normals in their segments' frames
+        (:func:`local_normals`); computed when ``inside_weight`` < 1 and not given.
     """
 
     def __init__(self, model: BodyModel, voxels: Any, voxel_size: float,
                  max_distance: float = 0.15, colour: ColourSelection | None = None,
-                 grid: VoxelGrid | None = None) -> None:
+                 grid: VoxelGrid | None = None, inside_weight: float = 1.0,
+                 normals: F64 | None = None) -> None:
         if not (math.isfinite(voxel_size) and voxel_size > 0.0):
             raise ValueError(f"voxel_size must be a positive number of metres, got {voxel_size}")
         if not (max_distance > 0.0):
@@ -143,6 +174,15 @@ class Objective:
             if colour.vertex_class.shape != (model.n_vertices,):
                 raise ValueError(f"colour.vertex_class must have shape ({model.n_vertices},)")
         self.colour = colour
+        if not 0.0 <= inside_weight <= 1.0:
+            raise ValueError(f"inside_weight must lie in [0, 1], got {inside_weight}")
+        self.inside_weight = float(inside_weight)
+        self._normals = None
+        if inside_weight < 1.0:
+            self._normals = local_normals(model) if normals is None else normals
+            if self._normals.shape != (model.n_vertices, *model.skin_segments.shape[1:], 3):
+                raise ValueError(f"normals must have shape ({model.n_vertices}, "
+                                 f"{model.skin_segments.shape[1]}, 3), got {self._normals.shape}")
 
     @property
     def voxels(self) -> F64:
@@ -173,10 +213,79 @@ class Objective:
         index, dist = self.match(points, ids)
         rows = np.empty((len(ids), jac.shape[2]))
         gradient = np.empty(jac.shape[2])
+        weights = self._weights(params, ids, points, index)
         cost = _objective_kernels.distance_rows(points, jac, self.grid.voxels, index, dist,
-                                                self.max_distance, _TINY_DISTANCE, rows,
-                                                gradient)
+                                                self.max_distance, _TINY_DISTANCE, weights,
+                                                rows, gradient)
         return Evaluation(float(cost), gradient, rows, dist, index, ids, points)
+
+
+    def _weights(self, params: Any, ids: I64, points: F64, index: I64) -> F64:
+        weights = np.ones(len(ids))
+        if self._normals is not None:
+            weights[self._inside(params, ids, points, index, self._normals)] = self.inside_weight
+        return weights
+
+    def _inside(self, params: Any, ids: I64, points: F64, index: I64,
+                normals: F64) -> NDArray[np.bool_]:
+        rotations = self.model.segment_transforms(params)[:, :, :3]
+        segs = self.model.skin_segments[ids]                                # (N, K)
+        posed = np.einsum("nk,nkij,nkj->ni", self.model.skin_weights[ids], rotations[segs],
+                          normals[ids])
+        matched = index >= 0
+        outward = self.grid.voxels[np.where(matched, index, 0)] - points
+        return matched & (np.einsum("ni,ni->n", outward, posed) > 0.0)
+
+    def inside(self, params: Any, vertex_ids: Any) -> NDArray[np.bool_]:
+        """(N,) whether each tracking vertex's closest voxel lies outward of it (matched only)."""
+        ids = np.ascontiguousarray(vertex_ids, dtype=np.int64)
+        points = self.model.skin(params, ids)
+        index, _ = self.match(points, ids)
+        normals = self._normals if self._normals is not None else local_normals(self.model)
+        return self._inside(params, ids, points, index, normals)
+
+
+def local_normals(model: BodyModel) -> F64:
+    """Build-pose unit vertex normals in each influencing segment's frame (V, K, 3).
+
+    Posed like the vertices: ``n_i(p) = sum_k w_k R_k(p) m_ik`` (unit up to the blend).
+    """
+    mesh = model.mesh
+    normals = vertex_normals(mesh.vertices, mesh.faces)                    # (V, 3), build pose
+    rotations = mesh.build_transforms[model.skin_segments, :, :3]           # (V, K, 3, 3)
+    return np.ascontiguousarray(np.einsum("vkji,vj->vki", rotations, normals))
+
+
+def offset_model(model: BodyModel, distance: float) -> BodyModel:
+    """``model`` with its surface pushed ``distance`` metres outwards along the normals.
+
+    Every vertex moves along its area-weighted build-pose normal before the
+    linear blend skinning, so the offset travels with the segments that carry
+    the vertex (see the module docstring). Skeleton, joints, vertex ids, parts
+    and faces are those of ``model``; only :meth:`BodyModel.skin` and
+    :meth:`BodyModel.skin_with_jacobian` see the offset surface.
+
+    Parameters
+    ----------
+    model : BodyModel
+    distance : float
+        Outward offset, metres (0 returns ``model`` itself; negative shrinks).
+
+    Returns
+    -------
+    BodyModel
+        A shallow copy sharing the mesh and labels with ``model``.
+    """
+    if not math.isfinite(distance):
+        raise ValueError(f"distance must be a finite number of metres, got {distance!r}")
+    if distance == 0.0:
+        return model
+    out = copy.copy(model)
+    # The normal in each influencing segment's frame, as the vertex is stored there.
+    out._local = np.ascontiguousarray(model._local + distance * local_normals(model))
+    out._rest_vertices = out.skin(np.zeros(len(model.build_params)))
+    out._rest_vertices.setflags(write=False)
+    return out
 
 
 def _mean_cost(dist: F64, index: I64, max_distance: float) -> float:
@@ -184,4 +293,4 @@ def _mean_cost(dist: F64, index: I64, max_distance: float) -> float:
     return float(d.mean()) if d.size else 0.0
 
 
-__all__ = ["ColourSelection", "Evaluation", "Objective"]
+__all__ = ["ColourSelection", "Evaluation", "Objective", "local_normals", "offset_model"]

@@ -6,6 +6,10 @@ Coverage rules
   another tube) and only those at least ``min_junction_distance`` from another
   tube (``BodyModel.junction_distance``) are candidates, which keeps samples
   away from the armpits and the crotch ("avoiding points close to the axil").
+* The soles (foot vertices whose build-pose normal points down, ``n_z <
+  -sole_normal``) are no candidates: no camera sees a sole, and on the floor
+  the hull ends at the working volume's lowest voxel layer, whose centres lie
+  half a voxel above the floor, so sole samples only lift the feet.
 * Each body part gets a quota (default: 5-15 per limb part as in the paper's
   experiments, more on the torso, see :data:`DEFAULT_QUOTAS`).
 * Within a part the draw is stratified along the part
@@ -33,7 +37,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from workers.tracker.mesh import PARTS
+from workers.tracker.mesh import PARTS, vertex_normals
 from workers.tracker.model import BodyModel
 
 I64 = NDArray[np.int64]
@@ -62,10 +66,14 @@ class SamplingRules:
         Samples per body part (parts left out get none).
     min_junction_distance : float
         Candidates lie at least this far (metres, build pose) from another tube.
+    sole_normal : float or None
+        Foot vertices whose build-pose unit normal has z below ``-sole_normal``
+        (the soles) are no candidates; None keeps them.
     """
 
     quotas: Mapping[str, int] = field(default_factory=lambda: dict(DEFAULT_QUOTAS))
     min_junction_distance: float = 0.03
+    sole_normal: float | None = 0.5
 
     def __post_init__(self) -> None:
         for name, q in self.quotas.items():
@@ -81,7 +89,7 @@ class SamplingRules:
         q = dict(self.quotas)
         for p in parts:
             q[p] = quota
-        return SamplingRules(q, self.min_junction_distance)
+        return SamplingRules(q, self.min_junction_distance, self.sole_normal)
 
 
 class Sampler(Protocol):
@@ -105,6 +113,10 @@ class StochasticSampler:
         self.rules = rules or SamplingRules()
         ok = model.surface_mask & (model.junction_distance >= self.rules.min_junction_distance)
         part = model.part_of_vertex
+        if self.rules.sole_normal is not None:
+            normals = vertex_normals(model.build_vertices, model.faces)
+            feet = np.isin(part, [PARTS.index("l_foot"), PARTS.index("r_foot")])
+            ok = ok & ~(feet & (normals[:, 2] < -self.rules.sole_normal))
         frac = model.part_fraction
         self._runs: dict[str, tuple[I64, I64, I64]] = {}
         self._plans: dict[tuple[str, ...], tuple[I64, I64, I64]] = {}

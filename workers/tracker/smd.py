@@ -59,7 +59,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from service import skeleton as sk
 from workers.tracker.limits import JointLimits, constrain
@@ -143,6 +143,19 @@ class SMDSettings:
     min_iterations : int
     residual_floor : float
         r_floor of the Gauss-Newton product (metres).
+    max_change : tuple of 2 floats or None
+        Largest change of one parameter in one iteration: metres (translation)
+        and radians (rotations). The cap on ``a`` bounds the step size, not
+        the step: a consistent stochastic gradient over many samples can
+        still swing a limb by a tenth of a radian at once. The clipped step is
+        treated like the projection (it enters ``g^c``). None: no clipping.
+    average_last : int
+        The result is the mean of the last ``average_last`` iterates (1: the
+        last one). With a new random sample at every iteration the iterates
+        jitter around the minimum by about one step; their average does not
+        (iterate averaging). The joint limits are a box, so the average is
+        feasible. 1 here (the paper's SMD); the tracker's default settings
+        average 5 (:class:`workers.tracker.tracker.TrackerSettings`).
     """
 
     mu: tuple[float, float, float] = (60.0, 60.0, 200.0)
@@ -153,6 +166,8 @@ class SMDSettings:
     patience: int = 2
     min_iterations: int = 3
     residual_floor: float = 0.01
+    max_change: tuple[float, float] | None = None
+    average_last: int = 1
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.lam <= 1.0:
@@ -163,6 +178,11 @@ class SMDSettings:
                 raise ValueError(f"{name} must be 3 non-negative numbers, got {values}")
         if any(v <= 0.0 for v in self.initial_step):
             raise ValueError("initial_step must be positive")
+        if self.average_last < 1:
+            raise ValueError(f"average_last must be at least 1, got {self.average_last}")
+        if self.max_change is not None and (len(self.max_change) != 2
+                                            or any(not (v > 0.0) for v in self.max_change)):
+            raise ValueError(f"max_change must be 2 positive numbers, got {self.max_change}")
 
 
 def gauss_newton_product(evaluation: Evaluation, vector: F64, residual_floor: float) -> F64:
@@ -189,17 +209,36 @@ class SMD:
     settings : SMDSettings, optional
     limits : JointLimits, optional
         The feasible set of the projection (eq. 5).
+    step_scale : array_like, shape (24,), optional
+        Multiplies the initial and largest step size of each parameter. The
+        gradient is a sum over the samples, so a stage whose sample moves a
+        parameter through many more samples than the stage the step sizes
+        were tuned for (the torso in an all-parts stage) takes steps that
+        many times larger; a scale below 1 restores the tuned step there
+        (the meta step ``mu`` is scaled alike, so the run is the one SMD would
+        make on the gradient multiplied by ``step_scale``).
     """
 
     def __init__(self, settings: SMDSettings | None = None,
-                 limits: JointLimits | None = None) -> None:
+                 limits: JointLimits | None = None, step_scale: ArrayLike | None = None) -> None:
         self.settings = settings or SMDSettings()
         self.limits = limits
         s = self.settings
-        self._mu = np.asarray(s.mu, dtype=np.float64)[PARAM_KIND]
-        self._a0 = np.asarray(s.initial_step, dtype=np.float64)[PARAM_KIND]
-        self._a_max = np.asarray(s.max_step, dtype=np.float64)[PARAM_KIND]
+        scale = np.ones(sk.N_PARAMS)
+        if step_scale is not None:
+            scale = np.asarray(step_scale, dtype=np.float64)
+            if scale.shape != (sk.N_PARAMS,) or not np.all(np.isfinite(scale)) \
+                    or np.any(scale <= 0.0):
+                raise ValueError(f"step_scale must be 24 positive numbers, got shape "
+                                 f"{scale.shape}")
+        # mu scales too, so that the run equals one on the gradient times ``scale``.
+        self._mu = np.asarray(s.mu, dtype=np.float64)[PARAM_KIND] * scale
+        self._a0 = np.asarray(s.initial_step, dtype=np.float64)[PARAM_KIND] * scale
+        self._a_max = np.asarray(s.max_step, dtype=np.float64)[PARAM_KIND] * scale
         self._rotation = PARAM_KIND != TRANSLATION
+        self._max_change: F64 | None = None
+        if s.max_change is not None:
+            self._max_change = np.where(self._rotation, s.max_change[1], s.max_change[0])
 
     def minimise(self, objective: Objective, params: F64, free: B, parts: Sequence[str],
                  sampler: Sampler, rng: np.random.Generator,
@@ -221,6 +260,7 @@ class SMD:
         converged = False
         ev: Evaluation | None = None
         it = 0
+        recent: list[F64] = []
         for it in range(1, max_iterations + 1):
             ids = sampler.draw(rng, parts)
             ev = objective.evaluate(p, ids)
@@ -229,7 +269,10 @@ class SMD:
             if it > 1:
                 a = a * np.maximum(0.5, 1.0 + self._mu * v * g)
                 np.minimum(a, self._a_max, out=a)
-            stepped = p - a * g
+            step = a * g
+            if self._max_change is not None:
+                np.clip(step, -self._max_change, self._max_change, out=step)
+            stepped = p - step
             projected = constrain(stepped, self.limits)
             gc = constrained_gradient(p, projected, a)
             if s.lam > 0.0:
@@ -239,6 +282,9 @@ class SMD:
                 v = a * gc
             delta = np.abs(projected - p)
             p = projected
+            if s.average_last > 1:
+                recent.append(p)
+                del recent[:-s.average_last]
             small = (delta[~self._rotation].max() < s.step_tolerance[0]
                      and delta[self._rotation].max() < s.step_tolerance[1])
             quiet = quiet + 1 if small else 0
@@ -246,6 +292,8 @@ class SMD:
                 converged = True
                 break
         assert ev is not None
+        if len(recent) > 1:
+            p = np.mean(recent, axis=0)
         final = objective.evaluate(p, ev.vertex_ids)
         return OptimiseResult(p, final.cost, final.coverage, it, converged, costs, final)
 

@@ -15,11 +15,21 @@ One frame (paper Fig. 9 and section 4.4)
    torso only, at most ``torso_iterations`` iterations.
 3. **Limbs and neck.** Then over the other 18 DOF with samples on every other
    part, at most ``limb_iterations`` iterations.
+4. **Everything.** Then over all 24 DOF with samples on every part, at most
+   ``final_iterations`` iterations (default 10), the torso's step sizes scaled
+   by ``final_torso_scale``. The torso stage alone leaves the torso's height
+   and heading nearly free (a vertical tube), and the limb stage cannot move
+   the torso, so without this stage the whole body drifts upwards (static
+   spread pose, 8 cameras, true model: +25 mm in z) and lags in turns.
    Convergence (SMD): every step below 0.3 mm and 2 mrad for two consecutive
    iterations (:class:`~workers.tracker.smd.SMDSettings`); LM: an accepted step
    below those, or the damping beyond 1e6.
-4. **Colour** (optional): the colour clusters' means are updated from the
+5. **Colour** (optional): the colour clusters' means are updated from the
    voxels matched at the last iteration (eq. 7, :mod:`workers.tracker.colour`).
+
+Every stage fits the model's surface offset outwards by ``surface_offset``
+voxels (half a voxel: what a surface voxel centre stands for,
+:func:`workers.tracker.objective.offset_model`); the joints are the model's.
 
 Lost track
 ----------
@@ -45,6 +55,7 @@ prediction) uses the unsmoothed estimates.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -58,7 +69,7 @@ from workers.tracker.colour import ColourModel
 from workers.tracker.limits import JointLimits, constrain
 from workers.tracker.lm import LevenbergMarquardt
 from workers.tracker.model import BodyModel
-from workers.tracker.objective import Objective
+from workers.tracker.objective import Objective, local_normals, offset_model
 from workers.tracker.sampling import (
     LIMB_PARTS,
     TORSO_PARTS,
@@ -94,10 +105,29 @@ class TrackerSettings:
         A new sample per iteration, or one fixed sample (LM always uses a fixed one).
     rules : SamplingRules
     smd : SMDSettings
+        Default: SMD's defaults with the result averaged over the last 5
+        iterates of each stage (``average_last``; removes the single-frame
+        jumps of a limb the stochastic samples cause).
     torso_iterations, limb_iterations : int
         Iteration caps of the two stages.
     final_iterations : int
         Cap of an optional third stage over all 24 DOF and every part (0: none).
+    final_torso_scale : float or None
+        Step-size factor of the torso's 6 parameters in the third stage (SMD).
+        The gradient is a sum over the samples, and the whole-body sample
+        moves the torso through ~5 times more of them than its own stage, so
+        the shared step sizes overshoot (limbs thrown off, frames lost; 1
+        keeps them). None scales by the torso quota over the whole-body quota
+        (0.18: the torso stage's steps); the default 0.5 lies between
+        (measured best on ``turn``, docs/tracker.md).
+    inside_weight : float
+        Gradient weight of samples inside the hull surface (1: symmetric; see
+        :class:`workers.tracker.objective.Objective`).
+    surface_offset : float
+        The fitted model surface is offset this many voxel edges outwards
+        along its normals (:func:`workers.tracker.objective.offset_model`), to
+        match what a surface voxel centre represents; 0 fits the model's own
+        surface.
     prediction_damping : float
         k of the constant-velocity prediction (0: none, 1: full velocity).
     max_distance : float
@@ -116,10 +146,13 @@ class TrackerSettings:
     optimizer: str = "smd"
     sampling: str = "stochastic"
     rules: SamplingRules = field(default_factory=SamplingRules)
-    smd: SMDSettings = field(default_factory=SMDSettings)
+    smd: SMDSettings = field(default_factory=lambda: SMDSettings(average_last=5))
     torso_iterations: int = 15
     limb_iterations: int = 25
-    final_iterations: int = 0
+    final_iterations: int = 10
+    final_torso_scale: float | None = 0.5
+    surface_offset: float = 0.5
+    inside_weight: float = 1.0
     prediction_damping: float = 0.5
     max_distance: float = 0.15
     lost_cost: float = 0.04
@@ -141,6 +174,15 @@ class TrackerSettings:
                              f"got {self.smoothing_width}")
         if not 0.0 <= self.prediction_damping <= 1.0:
             raise ValueError("prediction_damping must lie in [0, 1]")
+        if self.final_iterations < 0:
+            raise ValueError("final_iterations must be non-negative")
+        if self.final_torso_scale is not None and not self.final_torso_scale > 0.0:
+            raise ValueError(f"final_torso_scale must be positive, got {self.final_torso_scale}")
+        if not (math.isfinite(self.surface_offset) and self.surface_offset >= 0.0):
+            raise ValueError(f"surface_offset must be a non-negative number of voxels, "
+                             f"got {self.surface_offset}")
+        if not 0.0 <= self.inside_weight <= 1.0:
+            raise ValueError(f"inside_weight must lie in [0, 1], got {self.inside_weight}")
 
 
 @dataclass(frozen=True)
@@ -156,7 +198,7 @@ class FrameResult:
         Mean distance (metres) of the check sample.
     coverage : float
     iterations : int
-        Iterations of both stages.
+        Iterations of all stages.
     lost : bool
     ms : float
         Wall time of the tracking (all iterations), milliseconds.
@@ -169,6 +211,19 @@ class FrameResult:
     iterations: int
     lost: bool
     ms: float
+
+
+def final_step_scale(settings: TrackerSettings) -> F64:
+    """Step-size factors (24,) of the all-parts stage (``final_torso_scale``, see there)."""
+    scale = np.ones(sk.N_PARAMS)
+    factor = settings.final_torso_scale
+    if factor is None:
+        quotas = settings.rules.quotas
+        total = sum(int(quotas.get(p, 0)) for p in ALL_PARTS)
+        torso = sum(int(quotas.get(p, 0)) for p in TORSO_PARTS)
+        factor = torso / total if total and torso else 1.0
+    scale[TORSO_FREE] = factor
+    return scale
 
 
 def make_optimizer(settings: TrackerSettings) -> Optimizer:
@@ -205,6 +260,12 @@ class Tracker:
         self.rng = rng
         self.colour = colour
         self.optimizer = make_optimizer(s)
+        # Stages over every part (the third stage, the wider search after a lost frame).
+        self.all_parts_optimizer: Optimizer = self.optimizer
+        if s.optimizer == "smd":
+            self.all_parts_optimizer = SMD(s.smd, s.limits, final_step_scale(s))
+        self._fit_models: dict[float, BodyModel] = {}
+        self._normals: dict[int, F64] = {}
         deterministic = s.optimizer == "lm" or s.sampling == "deterministic"
         self.sampler: Sampler = (DeterministicSampler(model, s.rules) if deterministic
                                  else StochasticSampler(model, s.rules))
@@ -236,8 +297,25 @@ class Tracker:
         selection = None
         if self.colour is not None and voxel_colours is not None:
             selection = self.colour.selection(voxel_colours)
-        return Objective(self.model, voxels, voxel_size, self.settings.max_distance,
-                         colour=selection)
+        model = self.fit_model(voxel_size)
+        normals = None
+        if self.settings.inside_weight < 1.0:
+            normals = self._normals.get(id(model))
+            if normals is None:
+                normals = self._normals[id(model)] = local_normals(model)
+        return Objective(model, voxels, voxel_size, self.settings.max_distance,
+                         colour=selection, inside_weight=self.settings.inside_weight,
+                         normals=normals)
+
+    def fit_model(self, voxel_size: float) -> BodyModel:
+        """The model whose surface is fitted: offset by ``surface_offset`` voxels of this size."""
+        offset = self.settings.surface_offset * float(voxel_size)
+        if offset == 0.0:
+            return self.model
+        fitted = self._fit_models.get(offset)
+        if fitted is None:
+            fitted = self._fit_models[offset] = offset_model(self.model, offset)
+        return fitted
 
     def track(self, frame: int, voxels: Any, voxel_size: float,
               voxel_colours: Any = None) -> FrameResult:
@@ -264,8 +342,9 @@ class Tracker:
         iterations = 0
         if self.lost_run:
             # Wider search: everything free at once, twice the iterations.
-            res = self.optimizer.minimise(objective, start, ALL_FREE, ALL_PARTS, self.sampler,
-                                          self.rng, scale * s.limb_iterations)
+            res = self.all_parts_optimizer.minimise(objective, start, ALL_FREE, ALL_PARTS,
+                                                    self.sampler, self.rng,
+                                                    scale * s.limb_iterations)
             start, iterations = res.params, res.iterations
         torso = self.optimizer.minimise(objective, start, TORSO_FREE, TORSO_PARTS,
                                         self.sampler, self.rng, scale * s.torso_iterations)
@@ -274,8 +353,9 @@ class Tracker:
         iterations += torso.iterations + limbs.iterations
         params = limbs.params
         if s.final_iterations:
-            final = self.optimizer.minimise(objective, params, ALL_FREE, ALL_PARTS,
-                                            self.sampler, self.rng, s.final_iterations)
+            final = self.all_parts_optimizer.minimise(objective, params, ALL_FREE, ALL_PARTS,
+                                                      self.sampler, self.rng,
+                                                      s.final_iterations)
             params, limbs = final.params, final
             iterations += final.iterations
         check = objective.evaluate(params, self._check_sampler.draw(self._check_rng, ALL_PARTS))
