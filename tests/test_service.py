@@ -16,16 +16,13 @@ import re
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
 import zmq
-from processes import alive
+from processes import alive, wait_for
 
 from service import wire
 from service.config import ipc_endpoints, replay_config
@@ -210,15 +207,6 @@ def test_gap_records_mark_frames_dropped_before_the_pipeline() -> None:
     assert gap_records(None, {**previous, "frame": 0}, 30.0) == []
 
 
-def _wait_for(predicate: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
 
 def test_killed_worker_restarts_and_sigterm_stops_everything(tmp_path: Path) -> None:
     # 8 s at its own pace: time to act. The spread-arms pose held throughout, so the tracker
@@ -245,15 +233,15 @@ def test_killed_worker_restarts_and_sigterm_stops_everything(tmp_path: Path) -> 
             lines = f.read_text().splitlines() if f.is_file() else []
             return sum(not json.loads(x).get("lost") for x in lines if x.endswith("}"))
 
-        first = _wait_for(lambda: pids("segmentation"), 60, "the segmentation worker")[0]
-        _wait_for(lambda: pids("grabber"), 60, "the grabber")
-        _wait_for(lambda: tracked() >= 1, 60, "the first tracked pose")
+        first = wait_for(lambda: pids("segmentation"), 60, "the segmentation worker")[0]
+        wait_for(lambda: pids("grabber"), 60, "the grabber")
+        wait_for(lambda: tracked() >= 1, 60, "the first tracked pose")
         os.kill(first, signal.SIGKILL)
-        restarted = _wait_for(lambda: pids("segmentation")[1:], 30, "a restart")[0]
+        restarted = wait_for(lambda: pids("segmentation")[1:], 30, "a restart")[0]
         assert restarted != first
         assert "exited with status -9; restart 1/3" in log.read_text()
         before = poses()
-        _wait_for(lambda: poses() > before, 30, "poses after the restart")
+        wait_for(lambda: poses() > before, 30, "poses after the restart")
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == 0
     finally:

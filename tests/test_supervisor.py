@@ -24,13 +24,11 @@ import signal
 import subprocess
 import sys
 import threading
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
-from processes import alive
+from processes import alive, wait_for
 
 from service.config import SupervisorConfig, dump_config, ipc_endpoints, replay_config
 from service.lifecycle import (
@@ -59,15 +57,6 @@ def take(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _wait_for(predicate: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
 
 def _lines(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
@@ -94,7 +83,7 @@ def test_killed_replay_grabber_resumes_after_its_last_frame(take: Path, tmp_path
             grabber = next(c for c in supervisor.children if c.role == "grabber")
             # Once poses come out the pipeline flows: the grabber is mid-take, a few queue
             # depths ahead of the output.
-            _wait_for(lambda: grabber.pid is not None and len(_lines(out / "poses.jsonl")) >= 1,
+            wait_for(lambda: grabber.pid is not None and len(_lines(out / "poses.jsonl")) >= 1,
                       90, "the first poses")
             assert grabber.pid is not None
             killed.append(grabber.pid)
@@ -153,7 +142,7 @@ def test_killed_supervisor_leaves_no_orphan_and_its_folder_is_cleaned(take: Path
                                            "--no-color"),
                                 stdout=subprocess.DEVNULL, stderr=err, env=env)
     try:
-        _wait_for(lambda: "started grabber" in log.read_text(), 90, "the grabber")
+        wait_for(lambda: "started grabber" in log.read_text(), 90, "the grabber")
         folders = [f for f in tmp.iterdir() if (f / PID_FILE).is_file()]
         assert len(folders) == 1
         run_folder = folders[0]
@@ -168,7 +157,7 @@ def test_killed_supervisor_leaves_no_orphan_and_its_folder_is_cleaned(take: Path
     children = [int(p) for p in re.findall(r"\(pid (\d+)\)", text)]
     assert len(children) == 5, text  # output, tracker, reconstruction, seg0, grabber
     # Every worker notices by itself (PR_SET_PDEATHSIG = SIGTERM: the normal clean stop).
-    _wait_for(lambda: not [p for p in children if alive(p)], 20, "the workers to exit")
+    wait_for(lambda: not [p for p in children if alive(p)], 20, "the workers to exit")
     assert "supervisor (pid" in log.read_text()
     # The output stopped cleanly: stats.json written on the way out.
     assert (out / "stats.json").is_file()
