@@ -110,3 +110,46 @@ def test_background_initialisation_reports_no_spread_pose_after_init_frames() ->
     assert messages == ["2 attempts from frame 0: the hull has only 5 voxels: nobody in the "
                         "volume?"]
     assert ft.tracker is None and ft.untracked_init == frame
+
+
+def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_truth() -> None:
+    from dataclasses import replace
+
+    from service.skeleton import spread_arms_params
+    from workers.tracker.init import dimensions_for_height
+    from workers.tracker.model import BodyModel
+
+    # Upper arms 20 % longer than the table's at the table's reach: the spread-arms
+    # initialisation cannot see it, the frames where the elbows bend can.
+    table = dimensions_for_height(1.6)
+    reach = table.upper_arm + table.forearm + table.hand
+    upper = table.upper_arm * 1.2
+    rest = (reach - upper) / (table.forearm + table.hand)
+    dims = replace(table, upper_arm=upper, forearm=table.forearm * rest, hand=table.hand * rest)
+    subject = BodyModel(dims)
+    surface = np.flatnonzero(subject.surface_mask)
+
+    def hull(params: np.ndarray) -> np.ndarray:
+        cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
+        return ((cells + 0.5) * 0.02).astype(np.float32)
+
+    settings = PipelineSettings(refit_after=4, refit_bend=0.6,
+                                tracker=TrackerSettings(smoothing_width=1))
+    ft = FrameTracker(settings, 0.02)
+    start = spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims)
+    out = []
+    for frame in range(9):
+        p = start.copy()
+        p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.2)  # bending from frame 2 on
+        out += ft.push(frame, frame, hull(p))
+    assert ft.refit is not None and ft.refit_frame is not None
+    assert ft.model is not None and ft.initialisation is not None
+    initial = out[0].dims
+    assert initial is not None
+    # Moved at least half of the way from the initialisation's guess to the truth.
+    assert abs(ft.model.dims.upper_arm - upper) < 0.5 * abs(initial.upper_arm - upper)
+    # Frames come out with the lengths they were tracked with; tracking goes on.
+    assert out[ft.refit_frame].dims == ft.model.dims
+    assert out[ft.refit_frame - 1].dims == initial
+    assert ft.initialisation.model is ft.model and ft.tracker is not None
+    assert ft.tracker.model is ft.model and not out[-1].result.lost

@@ -15,10 +15,12 @@ from workers.tracker.init import (
     _LinearShape,
     dimensions_for_height,
     fit_shape,
+    fit_shape_frames,
     initial_pose,
     initialise,
     largest_component,
     measure_hull,
+    refit_body,
 )
 from workers.tracker.mesh import BodyShape
 from workers.tracker.model import BodyModel
@@ -156,6 +158,62 @@ def test_shape_fit_recovers_a_subject_far_from_the_table() -> None:
     # Vertex indices and faces do not change with the shape.
     assert after.model.n_vertices == before.model.n_vertices
 
+
+
+def _bent_elbows(dims: sk.BodyDimensions, bend: float) -> np.ndarray:
+    """The spread pose with both elbows bent ``bend`` radians and the knees a little."""
+    p = sk.spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims)
+    p[20] = p[21] = bend
+    p[22] = p[23] = 0.4
+    return p
+
+
+def test_several_frame_refit_moves_the_elbow_towards_the_truth() -> None:
+    # A subject whose upper arms are 20 % longer than the table's at the same reach
+    # (forearm and hand shorter): the spread pose cannot show it, bent elbows can.
+    table = dimensions_for_height(1.6)
+    reach = table.upper_arm + table.forearm + table.hand
+    upper = table.upper_arm * 1.2
+    rest = (reach - upper) / (table.forearm + table.hand)
+    dims = replace(table, upper_arm=upper, forearm=table.forearm * rest,
+                   hand=table.hand * rest)
+    subject = BodyModel(dims, resolution=FIT_RESOLUTION)
+    shape = BodyShape.for_dimensions(table)
+    poses = [sk.spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims),
+             _bent_elbows(dims, 1.2), _bent_elbows(dims, 0.7)]
+    hulls = [perfect_hull(subject, p) for p in poses]
+    fit = refit_body(table, shape, poses, hulls, VOXEL, start_iterations=3, iterations=4,
+                     splits=(1.0, 1.2))
+    assert fit.cost < fit.start_cost
+    assert abs(fit.dims.upper_arm - dims.upper_arm) < 0.4 * abs(table.upper_arm - dims.upper_arm)
+    # The elbows of the bent frames come closer to the truth than with the table body.
+    elbows = [sk.ALL_JOINTS.index(j) for j in ("l_elbow", "r_elbow")]
+    refitted = BodyModel(fit.dims, fit.shape, FIT_RESOLUTION)
+    start = BodyModel(table, shape, FIT_RESOLUTION)
+    for k in (1, 2):
+        truth = subject.joint_array(poses[k])[elbows]
+        before = np.linalg.norm(start.joint_array(poses[k])[elbows] - truth, axis=1)
+        after = np.linalg.norm(refitted.joint_array(fit.poses[k])[elbows] - truth, axis=1)
+        assert after.max() < 0.5 * before.min()
+    # The reach the spread pose measured is kept.
+    got = fit.dims.upper_arm + fit.dims.forearm + fit.dims.hand
+    assert got == pytest.approx(reach, rel=0.03)
+
+
+def test_several_frame_refit_keeps_a_table_subject() -> None:
+    table = dimensions_for_height(1.7)
+    subject = BodyModel(table, resolution=FIT_RESOLUTION)
+    poses = [_bent_elbows(table, 1.1)]
+    hulls = [perfect_hull(subject, poses[0])]
+    fit = fit_shape_frames(table, BodyShape.for_dimensions(table), poses, hulls, VOXEL, 4)
+    assert fit.dims.upper_arm == pytest.approx(table.upper_arm, rel=0.03)
+    assert fit.dims.thigh == pytest.approx(table.thigh, rel=0.03)
+    np.testing.assert_allclose(fit.poses[0][:3], poses[0][:3], atol=0.01)
+    with pytest.raises(ValueError, match="one pose per hull"):
+        fit_shape_frames(table, BodyShape.for_dimensions(table), poses, [], VOXEL)
+    with pytest.raises(ValueError, match=r"hulls\[0\] must have shape"):
+        fit_shape_frames(table, BodyShape.for_dimensions(table), poses, [np.zeros((3, 3))],
+                         VOXEL)
 
 # -- re-initialisation after a lost track ------------------------------------------------------
 

@@ -47,12 +47,22 @@ Levenberg-Marquardt on a coarse mesh linear in the shape factors, a symmetric
 model-to-hull and hull-to-model cost, several starts); the full mesh is built
 once with the result. With ``shape=False`` the table-scaled model's pose is
 refined by SMD (``refine_rounds`` rounds of torso then limbs) for each heading
-candidate. See docs/initialisation.md for the measurements.
+candidate.
+
+Several-frame refit
+-------------------
+:func:`fit_shape_frames` refits the shape over several frames (each frame's pose
+refined too), :func:`refit_body` from several elbow positions along the arm
+(:data:`ARM_SPLITS`): bent elbows show where the elbow lies, the spread pose does
+not. ``FrameTracker`` runs it once when ``PipelineSettings.refit_after`` > 0 (off by
+default: no gain measured on tracked takes). See docs/initialisation.md for the
+measurements.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -367,6 +377,74 @@ class _LinearShape:
         return self.model.skin_linearised(params, self.shape_of(theta)[0], local, jacobian)
 
 
+#: Huber radius and drop distance of the shape fit's pairs, metres; the finite
+#: difference step of its shape factors.
+_HUBER, _DROP, _EPS = 0.03, 0.12, 1e-4
+
+
+def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offset: float,
+                p: F64, theta: F64, with_jacobian: bool
+                ) -> tuple[float, F64 | None, F64 | None]:
+    """The symmetric hull cost of one frame (see :func:`fit_shape`), without the prior.
+
+    Returns the cost (square metres) and, with ``with_jacobian``, the Gauss-Newton
+    normal matrix ``A`` (24 + K, 24 + K) and gradient ``g`` (24 + K,) over the pose
+    and the K shape factors.
+    """
+    from scipy.spatial import cKDTree
+
+    model = lin.model
+    n_all = sk.N_PARAMS + len(lin.names)
+    x_all, jac_pose = lin.vertices(p, theta, with_jacobian)
+    normals = vertex_normals(x_all, model.faces)
+    y = (x_all + offset * normals)[surface]
+    n = normals[surface]
+    # Model to hull.
+    d_a, i_a = hull_tree.query(y, distance_upper_bound=_DROP)
+    ok_a = np.isfinite(d_a)
+    r_a = y[ok_a] - hull[i_a[ok_a]]
+    up_a = (n[ok_a, 2] > 0.5) & (np.einsum("ij,ij->i", -r_a, n[ok_a]) > 0.0)
+    # Hull to model.
+    d_b, i_b = cKDTree(y).query(hull, distance_upper_bound=_DROP)
+    ok_b = np.isfinite(d_b)
+    k_b = i_b[ok_b]
+    r_b = y[k_b] - hull[ok_b]
+    up_b = (n[k_b, 2] > 0.5) & (np.einsum("ij,ij->i", -r_b, n[k_b]) > 0.0)
+    rows = [surface[ok_a], surface[k_b]]
+    w = []
+    for r, up, count in ((r_a, up_a, len(y)), (r_b, up_b, len(hull))):
+        dist = np.linalg.norm(r, axis=1)
+        wi = np.where(dist < _HUBER, 1.0, _HUBER / np.maximum(dist, 1e-12)) / count
+        wi[up] = 0.0
+        w.append(wi)
+    weights = np.concatenate(w)
+    residual = np.concatenate([r_a, r_b])
+    cost = float(np.sum(weights * np.einsum("ij,ij->i", residual, residual)))
+    if not with_jacobian:
+        return cost, None, None
+    assert jac_pose is not None
+    # Residuals of one vertex share its Jacobian: sum their weights and
+    # weighted residuals per vertex, so the normal equations have one row
+    # block per vertex, not per pair.
+    vid_all = np.concatenate(rows)
+    vid, inverse = np.unique(vid_all, return_inverse=True)
+    w_sum = np.bincount(inverse, weights, minlength=len(vid))
+    wr_sum = np.stack([np.bincount(inverse, weights * residual[:, c], minlength=len(vid))
+                       for c in range(3)], axis=1)
+    J = np.empty((len(vid), 3, n_all))
+    J[:, :, :sk.N_PARAMS] = jac_pose[vid]
+    for k in range(len(lin.names)):
+        t = theta.copy()
+        t[k] += _EPS
+        xk = lin.vertices(p, t)[0]
+        J[:, :, sk.N_PARAMS + k] = (xk[vid] - x_all[vid]) / _EPS
+    # einsum, not a BLAS product: multi-threaded BLAS on a busy machine was 30x slower.
+    Jw = (J * np.sqrt(w_sum)[:, None, None]).reshape(-1, n_all)
+    A = np.einsum("na,nb->ab", Jw, Jw)
+    g = np.einsum("nia,ni->a", J, wr_sum)
+    return cost, A, g
+
+
 def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: float,
               iterations: int = 25, outside_offset: float | None = None,
               linear: _LinearShape | None = None, prior_scale: float = 0.003,
@@ -436,61 +514,14 @@ def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: flo
     surface = np.flatnonzero(model.surface_mask)
     hull_tree = cKDTree(hull)
     n_theta = len(lin.names)
-    n_all = sk.N_PARAMS + n_theta
-    huber, drop, eps = 0.03, 0.12, 1e-4
 
     def evaluate(p: F64, theta: F64, with_jacobian: bool
                  ) -> tuple[float, F64 | None, F64 | None]:
-        x_all, jac_pose = lin.vertices(p, theta, with_jacobian)
-        normals = vertex_normals(x_all, model.faces)
-        y = (x_all + offset * normals)[surface]
-        n = normals[surface]
-        # Model to hull.
-        d_a, i_a = hull_tree.query(y, distance_upper_bound=drop)
-        ok_a = np.isfinite(d_a)
-        r_a = y[ok_a] - hull[i_a[ok_a]]
-        up_a = (n[ok_a, 2] > 0.5) & (np.einsum("ij,ij->i", -r_a, n[ok_a]) > 0.0)
-        # Hull to model.
-        d_b, i_b = cKDTree(y).query(hull, distance_upper_bound=drop)
-        ok_b = np.isfinite(d_b)
-        k_b = i_b[ok_b]
-        r_b = y[k_b] - hull[ok_b]
-        up_b = (n[k_b, 2] > 0.5) & (np.einsum("ij,ij->i", -r_b, n[k_b]) > 0.0)
-        rows = [surface[ok_a], surface[k_b]]
-        res = [r_a, r_b]
-        w = []
-        for r, up, count in ((r_a, up_a, len(y)), (r_b, up_b, len(hull))):
-            dist = np.linalg.norm(r, axis=1)
-            wi = np.where(dist < huber, 1.0, huber / np.maximum(dist, 1e-12)) / count
-            wi[up] = 0.0
-            w.append(wi)
-        weights = np.concatenate(w)
-        residual = np.concatenate(res)
+        cost, A, g = _data_terms(lin, surface, hull, hull_tree, offset, p, theta, with_jacobian)
         prior = prior_scale * (theta - 1.0) / lin.sigma
-        cost = float(np.sum(weights * np.einsum("ij,ij->i", residual, residual))
-                     + prior @ prior)
-        if not with_jacobian:
+        cost += float(prior @ prior)
+        if A is None or g is None:
             return cost, None, None
-        assert jac_pose is not None
-        # Residuals of one vertex share its Jacobian: sum their weights and
-        # weighted residuals per vertex, so the normal equations have one row
-        # block per vertex, not per pair.
-        vid_all = np.concatenate(rows)
-        vid, inverse = np.unique(vid_all, return_inverse=True)
-        w_sum = np.bincount(inverse, weights, minlength=len(vid))
-        wr_sum = np.stack([np.bincount(inverse, weights * residual[:, c], minlength=len(vid))
-                           for c in range(3)], axis=1)
-        J = np.empty((len(vid), 3, n_all))
-        J[:, :, :sk.N_PARAMS] = jac_pose[vid]
-        for k in range(n_theta):
-            t = theta.copy()
-            t[k] += eps
-            xk = lin.vertices(p, t)[0]
-            J[:, :, sk.N_PARAMS + k] = (xk[vid] - x_all[vid]) / eps
-        # einsum, not a BLAS product: multi-threaded BLAS on a busy machine was 30x slower.
-        Jw = (J * np.sqrt(w_sum)[:, None, None]).reshape(-1, n_all)
-        A = np.einsum("na,nb->ab", Jw, Jw)
-        g = np.einsum("nia,ni->a", J, wr_sum)
         dprior = prior_scale / lin.sigma
         A[sk.N_PARAMS:, sk.N_PARAMS:] += np.diag(dprior * dprior)
         g[sk.N_PARAMS:] += dprior * prior
@@ -561,6 +592,228 @@ def fit_body(dims: sk.BodyDimensions, poses: list[F64], voxels: Any, voxel_size:
                      factors=best.factors)
 
 
+@dataclass(frozen=True)
+class FramesFit:
+    """Result of :func:`fit_shape_frames`.
+
+    Attributes
+    ----------
+    dims : BodyDimensions
+        Fitted segment lengths, metres.
+    shape : BodyShape
+        Fitted girths.
+    poses : list of ndarray, shape (24,)
+        The refined pose of each frame, in the order given.
+    cost : float
+        Final cost (the frames' mean symmetric cost plus the prior), square metres.
+    start_cost : float
+        The same at the start.
+    data_cost : float
+        ``cost`` without the prior.
+    factors : dict of str to float
+        The fitted factors on the starting model's values.
+    """
+
+    dims: sk.BodyDimensions
+    shape: BodyShape
+    poses: list[F64]
+    cost: float
+    start_cost: float
+    data_cost: float
+    factors: dict[str, float]
+
+
+def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
+                     hulls: Sequence[Any], voxel_size: float, iterations: int = 10,
+                     outside_offset: float | None = None, prior_scale: float = 0.003,
+                     reach_sd: float | None = None) -> FramesFit:
+    """Refit the body shape jointly over several frames, each frame's pose refined too.
+
+    The spread-arms frame cannot show where the elbow (or the knee) lies along a
+    straight limb; frames where it bends can. This is :func:`fit_shape`'s cost
+    (symmetric, Huber, offset surface, up-facing surfaces one-sided) averaged over
+    the frames, minimised by Levenberg-Marquardt over the K x 24 pose parameters
+    and the shared shape factors (:data:`FIT_LENGTHS`, :data:`FIT_GIRTHS`, factors
+    on ``dims`` and ``shape``, with the same prior around them). The normal
+    equations are block-arrow shaped (each pose couples only with the shape) and
+    small (24 K + 13), so they are solved densely.
+
+    Parameters
+    ----------
+    dims : BodyDimensions
+        The current lengths (metres): the start, and the prior's centre.
+    shape : BodyShape
+        The current girths.
+    poses : sequence of ndarray, shape (24,)
+        Each frame's starting pose (e.g. the tracker's).
+    hulls : sequence of ndarray, shape (M_k, 3)
+        Each frame's surface voxel centres, world metres.
+    voxel_size : float
+        Voxel edge, metres.
+    iterations : int
+        Levenberg-Marquardt steps.
+    outside_offset : float, optional
+        Outward offset of the model surface, metres; ``voxel_size / 2`` by default.
+    prior_scale : float
+        Metres of residual one prior standard deviation costs.
+    reach_sd : float, optional
+        Relative standard deviation of a prior keeping the arm's reach
+        (upper arm + forearm + hand) at that of ``dims`` -- the spread-arms frame
+        measures the reach well, the bent frames only the split; None: no such prior.
+
+    Returns
+    -------
+    FramesFit
+    """
+    from scipy.spatial import cKDTree
+
+    from workers.tracker.limits import constrain
+
+    if len(poses) != len(hulls) or not poses:
+        raise ValueError(f"need one pose per hull and at least one, got {len(poses)} poses "
+                         f"and {len(hulls)} hulls")
+    if not voxel_size > 0.0:
+        raise ValueError(f"voxel_size must be positive (metres), got {voxel_size}")
+    clouds = [np.asarray(h, dtype=np.float64) for h in hulls]
+    for k, cloud in enumerate(clouds):
+        if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) < 10:
+            raise ValueError(f"hulls[{k}] must have shape (M, 3) with M >= 10, got {cloud.shape}")
+    # Feasible starts: a step is projected onto the limits, so an infeasible start
+    # would make every step's cost jump.
+    ps = [constrain(check_params(p)) for p in poses]
+    lin = _LinearShape(dims, shape)
+    surface = np.flatnonzero(lin.model.surface_mask)
+    trees = [cKDTree(c) for c in clouds]
+    offset = voxel_size / 2.0 if outside_offset is None else outside_offset
+    n_frames, n_pose, n_theta = len(ps), sk.N_PARAMS, len(lin.names)
+    n_all = n_frames * n_pose + n_theta
+    dprior = prior_scale / lin.sigma
+    # The reach prior is linear in the factors: prior_scale * (c @ (theta - 1)) / reach_sd
+    # with c the arm segments' shares of the reach.
+    reach_row = np.zeros(n_theta)
+    if reach_sd is not None:
+        reach = dims.upper_arm + dims.forearm + dims.hand
+        for name in ("upper_arm", "forearm", "hand"):
+            reach_row[lin.names.index(name)] = getattr(dims, name) / reach
+        reach_row *= prior_scale / reach_sd
+
+    def priors(theta: F64) -> float:
+        prior = prior_scale * (theta - 1.0) / lin.sigma
+        r = float(reach_row @ (theta - 1.0))
+        return float(prior @ prior) + r * r
+
+    def evaluate(params: list[F64], theta: F64, with_jacobian: bool
+                 ) -> tuple[float, F64 | None, F64 | None]:
+        prior = prior_scale * (theta - 1.0) / lin.sigma
+        cost = priors(theta)
+        H = np.zeros((n_all, n_all)) if with_jacobian else None
+        G = np.zeros(n_all) if with_jacobian else None
+        for k in range(n_frames):
+            c, A, g = _data_terms(lin, surface, clouds[k], trees[k], offset, params[k], theta,
+                                  with_jacobian)
+            cost += c / n_frames
+            if H is None or G is None or A is None or g is None:
+                continue
+            pk, sh = slice(k * n_pose, (k + 1) * n_pose), slice(n_frames * n_pose, n_all)
+            H[pk, pk] = A[:n_pose, :n_pose] / n_frames
+            H[pk, sh] = A[:n_pose, n_pose:] / n_frames
+            H[sh, pk] = A[n_pose:, :n_pose] / n_frames
+            H[sh, sh] += A[n_pose:, n_pose:] / n_frames
+            G[pk] = g[:n_pose] / n_frames
+            G[sh] += g[n_pose:] / n_frames
+        if H is not None and G is not None:
+            H[n_frames * n_pose:, n_frames * n_pose:] += (np.diag(dprior * dprior)
+                                                          + np.outer(reach_row, reach_row))
+            G[n_frames * n_pose:] += dprior * prior + reach_row * float(reach_row @ (theta - 1.0))
+        return cost, H, G
+
+    theta = np.ones(n_theta)
+    mu = 1e-3
+    cost, H, G = evaluate(ps, theta, True)
+    start_cost = cost
+    for _ in range(iterations):
+        assert H is not None and G is not None
+        step = np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-9), -G)
+        ps_new = [constrain(p + step[k * n_pose:(k + 1) * n_pose]) for k, p in enumerate(ps)]
+        theta_new = np.clip(theta + step[n_frames * n_pose:], 0.6, 1.6)
+        new_cost, _, _ = evaluate(ps_new, theta_new, False)
+        if new_cost < cost:
+            ps, theta = ps_new, theta_new
+            cost, H, G = evaluate(ps, theta, True)
+            mu = max(mu / 3.0, 1e-6)
+        else:
+            mu *= 4.0
+            if mu > 1e3:
+                break
+    fitted_dims, fitted_shape = lin.shape_of(theta)
+    factors = dict(zip(lin.names, theta.tolist(), strict=True))
+    return FramesFit(fitted_dims, fitted_shape, ps, cost, start_cost, cost - priors(theta),
+                     factors)
+
+
+#: Elbow positions :func:`refit_body` starts from: factors on the upper arm, the
+#: forearm and the hand scaled together to keep the reach. The fit alone moves the
+#: elbow along the arm by a few millimetres per step at most (closest-point residuals
+#: are normal to the surface; only the bend sees the elbow), so it is searched: the
+#: CMU subjects' upper arms are ~20 % longer than the table's. The wrist is not
+#: searched: the model's hand is rigid with the forearm, so no pose shows where the
+#: wrist lies between the elbow and the finger tips (the CMU "hands", a BVH end
+#: site, are 3.8 cm long; measured, starts with short hands were not preferred).
+ARM_SPLITS: tuple[float, ...] = (1.0, 1.1, 1.2, 0.9)
+
+
+def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
+               hulls: Sequence[Any], voxel_size: float, start_iterations: int = 4,
+               iterations: int = 8, splits: Sequence[float] = ARM_SPLITS,
+               reach_sd: float | None = 0.02) -> FramesFit:
+    """:func:`fit_shape_frames` from several elbow positions; the lowest data cost wins.
+
+    Every start of :data:`ARM_SPLITS` (upper-arm factors on ``dims``, the forearm
+    and hand scaled to keep the shoulder-to-finger-tip reach) is fitted for
+    ``start_iterations`` steps; the one whose hulls fit best (the data cost: each
+    start's prior is centred on itself) continues for ``iterations`` more. Meant for
+    frames where the elbows bend: on straight arms the splits tie and the first,
+    ``dims`` itself, is kept (ties go to the earlier split).
+
+    Parameters
+    ----------
+    dims, shape, poses, hulls, voxel_size
+        As in :func:`fit_shape_frames`.
+    start_iterations, iterations : int
+        Levenberg-Marquardt steps per start, and for the winner.
+    splits : sequence of float
+        Upper-arm factors to start from.
+    reach_sd : float, optional
+        The reach prior of :func:`fit_shape_frames` (relative sd, around ``dims``' reach).
+
+    Returns
+    -------
+    FramesFit
+        The winner's fit (``start_cost``: the cost of ``dims`` and ``poses`` unchanged).
+    """
+    reach = dims.upper_arm + dims.forearm + dims.hand
+    best: FramesFit | None = None
+    base: FramesFit | None = None
+    for upper in splits:
+        u = dims.upper_arm * upper
+        rest = (reach - u) / (dims.forearm + dims.hand)
+        if rest < 0.5:
+            continue
+        start = replace(dims, upper_arm=u, forearm=dims.forearm * rest, hand=dims.hand * rest)
+        fit = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
+                               reach_sd=reach_sd)
+        if base is None:
+            base = fit
+        # A small margin: the fit is not exact, and a tie keeps the earlier split.
+        if best is None or fit.data_cost < best.data_cost * (1.0 - 1e-3):
+            best = fit
+    if best is None or base is None:
+        raise ValueError("no arm split is feasible for these dimensions")
+    final = fit_shape_frames(best.dims, best.shape, best.poses, hulls, voxel_size, iterations,
+                             reach_sd=reach_sd)
+    return replace(final, start_cost=base.start_cost)
+
+
 def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
                refine_rounds: int = 3, max_distance: float = 0.15,
                shape: bool = True, final_smd: bool = False) -> Initialisation:
@@ -620,11 +873,13 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
 
 __all__ = [
     "ANTHROPOMETRIC_RATIOS",
+    "ARM_SPLITS",
     "FIT_GIRTHS",
     "FIT_LENGTHS",
     "FIT_RESOLUTION",
     "START_HANDS",
     "START_LEGS",
+    "FramesFit",
     "HullMeasurements",
     "Initialisation",
     "NoSpreadPose",
@@ -632,9 +887,11 @@ __all__ = [
     "dimensions_for_height",
     "fit_body",
     "fit_shape",
+    "fit_shape_frames",
     "initial_pose",
     "initialise",
     "largest_component",
     "measure_hull",
     "refine",
+    "refit_body",
 ]

@@ -22,6 +22,10 @@ or sockets: :class:`TakePipeline` feeds it the hulls it reconstructs, the live
 service's tracker process (:mod:`workers.tracker.process`) the hulls it receives,
 so ``replay`` gives the poses of ``track``.
 
+With ``PipelineSettings.refit_after`` > 0 the body shape is refitted once over the
+initialisation frame and the frames where the elbows bent most (off by default; see
+:class:`FrameTracker`).
+
 Live, the initialisation (seconds) can run on a background thread
 (``FrameTracker(..., background_init=True)``): the frames that arrive meanwhile come
 out at once as lost and ``initialising`` (untracked, not dropped), and tracking starts
@@ -33,7 +37,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -46,16 +50,25 @@ from workers.reconstruction import VoxelGrid as ReconstructionGrid
 from workers.segmentation import BackgroundModel, CollinearitySegmenter
 from workers.tracker.colour import ColourModel, ColourSettings
 from workers.tracker.init import (
+    FramesFit,
     Initialisation,
     NoSpreadPose,
     initial_pose,
     initialise,
     measure_hull,
     refine,
+    refit_body,
 )
 from workers.tracker.model import BodyModel
 from workers.tracker.objective import Objective
 from workers.tracker.tracker import FrameResult, Tracker, TrackerSettings, TrajectorySmoother
+
+#: The elbow parameters whose most bent frames the shape refit uses (name, index in params).
+REFIT_JOINTS: tuple[tuple[str, int], ...] = (("l_elbow", 20), ("r_elbow", 21))
+
+#: A shape refit that changes no segment length by this fraction is not taken up (a new
+#: model restarts the tracker's samplers for nothing).
+REFIT_MIN_CHANGE = 0.02
 
 #: The background initialisation's catch-up tracks every this many hulls that arrived while
 #: it ran (2: like a 15 fps camera; half the work of tracking them all).
@@ -89,8 +102,15 @@ class PipelineSettings:
     reinit_after : int
         Consecutive lost frames after which the spread-arms pose is looked for again.
     refine_shape : bool
-        Refine limb lengths and girths on the initialisation frame
-        (:func:`workers.tracker.init.refine_shape`).
+        Fit limb lengths and girths on the initialisation frame
+        (:func:`workers.tracker.init.fit_body`).
+    refit_after : int
+        Tracked frames after the initialisation from which the body shape is refitted
+        once over several stored frames (:func:`workers.tracker.init.refit_body`): the
+        initialisation frame and the frames where each elbow bent most, once both bent
+        at least ``refit_bend`` radians; 0 = never. Needs ``refine_shape``.
+    refit_bend : float
+        Elbow bend (radians) a stored frame must show before the refit runs.
     """
 
     resolution: int = 128
@@ -110,6 +130,8 @@ class PipelineSettings:
     init_frames: int = 60
     reinit_after: int = 5
     refine_shape: bool = True
+    refit_after: int = 0
+    refit_bend: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -191,6 +213,18 @@ class FrameTracker:
         else draws from it meanwhile), but which hulls they see depends on timing.
     on_init_thread : callable, optional
         Called first on each background thread (e.g. to lower its scheduling priority).
+
+    Notes
+    -----
+    The shape refit (``settings.refit_after``): while tracking, the hull and pose of the
+    frame where each elbow bent most are kept (with the initialisation frame's); once
+    ``refit_after`` frames were tracked and both elbows bent ``refit_bend``, the lengths
+    and girths are refitted over those frames (:func:`workers.tracker.init.refit_body`,
+    each frame's pose refined too), the full model is rebuilt and the tracker goes on with
+    it from its current pose (colour clusters kept). It runs once, on the caller's thread
+    (seconds: ``TakePipeline``), or with ``background_init`` on a background thread while
+    tracking goes on with the old model; :attr:`refit` and :attr:`refit_seconds` tell
+    the outcome.
     """
 
     def __init__(self, settings: PipelineSettings, voxel_size: float,
@@ -212,7 +246,8 @@ class FrameTracker:
         self.init_seconds: list[float] = []
         self._smoother = TrajectorySmoother(settings.tracker.smoothing_width)
         self._pending: dict[int, tuple[dict[str, float], int, np.ndarray,
-                                       np.ndarray | None, dict[str, Any], bool]] = {}
+                                       np.ndarray | None, dict[str, Any], bool,
+                                       BodyDimensions | None]] = {}
         self._first: int | None = None
         self._reported = False
         self._attempts = 0
@@ -225,6 +260,17 @@ class FrameTracker:
         self._backlog: list[tuple[int, np.ndarray, np.ndarray | None]] = []
         self._lock = threading.Lock()
         self._stopped = threading.Event()
+        #: The shape refit's outcome (None until it ran), its seconds and the frame it
+        #: was taken up at.
+        self.refit: FramesFit | None = None
+        self.refit_seconds = 0.0
+        self.refit_frame: int | None = None
+        # Stored frames, name -> (elbow bend, voxels, params); "init" has bend 0.
+        self._refit_store: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
+        self._tracked_since_init = 0
+        self._refit_state = "waiting"  # "running", "done"
+        self._refit_job: threading.Thread | None = None
+        self._refit_output: tuple[FramesFit, BodyModel] | BaseException | None = None
 
     @property
     def model(self) -> BodyModel | None:
@@ -273,9 +319,12 @@ class FrameTracker:
                 if result is None:
                     self._check_search(frame)
             elif self.tracker is not None:
+                self._collect_refit(frame)
                 result = self.tracker.track(frame, voxels, self.voxel_size, colours)
                 if result.lost and self.tracker.lost_run >= self.settings.reinit_after:
                     self._try_reinitialise(voxels)
+                elif not result.lost:
+                    self._observe(frame, voxels, result.params)
         if result is None:
             # A dropped (or not yet initialised) frame keeps the last state, as lost ones do.
             params = self.tracker.current.copy() if self.tracker is not None else np.zeros(24)
@@ -283,8 +332,9 @@ class FrameTracker:
         self.untracked_init += int(initialising)
         stage_ms = {**(ms or {}), "track": (time.perf_counter() - t0) * 1e3}
         kept = voxels if voxels is not None else np.empty((0, 3), np.float32)
+        dims = self.model.dims if self.model is not None else None
         self._pending[frame] = (stage_ms, int(t_ns), kept, colours, dict(extra or {}),
-                                initialising)
+                                initialising, dims)
         return [self._emit(r) for r in self._smoother.push(result)]
 
     def flush(self) -> list[TrackedFrame]:
@@ -312,10 +362,87 @@ class FrameTracker:
         return True
 
     def _emit(self, result: FrameResult) -> TrackedFrame:
-        stage_ms, t_ns, voxels, colours, extra, initialising = self._pending.pop(result.frame)
-        model = self.model
-        return TrackedFrame(result, stage_ms, t_ns, voxels, colours,
-                            model.dims if model is not None else None, extra, initialising)
+        # The dims the frame was tracked with (a shape refit may have come since).
+        stage_ms, t_ns, voxels, colours, extra, initialising, dims = self._pending.pop(
+            result.frame)
+        return TrackedFrame(result, stage_ms, t_ns, voxels, colours, dims, extra, initialising)
+
+    def _observe(self, frame: int, voxels: np.ndarray, params: np.ndarray) -> None:
+        """Keep the frames the shape refit needs; start it when they are there."""
+        s = self.settings
+        if self._refit_state != "waiting" or s.refit_after <= 0 or not s.refine_shape:
+            return
+        self._tracked_since_init += 1
+        kept: np.ndarray | None = None  # one copy when a frame is kept for both elbows
+        for name, index in REFIT_JOINTS:
+            bend = float(params[index])
+            if name not in self._refit_store or bend > self._refit_store[name][0]:
+                kept = np.array(voxels, copy=True) if kept is None else kept
+                self._refit_store[name] = (bend, kept, params.copy())
+        bends = [self._refit_store[name][0] for name, _ in REFIT_JOINTS]
+        if (self._tracked_since_init >= s.refit_after and min(bends) >= s.refit_bend
+                and "init" in self._refit_store):
+            self._start_refit()
+
+    def _start_refit(self) -> None:
+        assert self.initialisation is not None
+        model = self.initialisation.model
+        stored: list[tuple[np.ndarray, np.ndarray]] = []
+        for _, voxels, params in self._refit_store.values():
+            if not any(v is voxels for v, _ in stored):
+                stored.append((voxels, params))
+        self._refit_store.clear()
+        self._refit_state = "running"
+
+        def run() -> None:
+            t0 = time.perf_counter()
+            output: tuple[FramesFit, BodyModel] | BaseException
+            try:
+                fit = refit_body(model.dims, model.shape, [p for _, p in stored],
+                                 [v for v, _ in stored], self.voxel_size)
+                output = (fit, model.with_shape(fit.dims, fit.shape))
+            except Exception as exc:  # handed to the tracking thread by _collect_refit
+                output = exc
+            with self._lock:
+                self.refit_seconds = time.perf_counter() - t0
+                self._refit_output = output
+
+        if self.background_init:
+            self._refit_job = threading.Thread(target=run, name="hulltrack-refit", daemon=True)
+            self._refit_job.start()
+        else:
+            run()
+
+    def _collect_refit(self, frame: int) -> None:
+        """Take up a finished shape refit: the tracker goes on with the new model."""
+        if self._refit_state != "running":
+            return
+        with self._lock:
+            output, self._refit_output = self._refit_output, None
+        if output is None:
+            return
+        self._refit_state = "done"
+        self._refit_job = None
+        if isinstance(output, BaseException):
+            raise output
+        fit, model = output
+        old_dims = self.initialisation.model.dims if self.initialisation is not None else None
+        changes = [abs(getattr(fit.dims, name) / getattr(old_dims, name) - 1.0)
+                   for name in ("spine", "upper_arm", "forearm", "hand", "thigh", "shank")
+                   ] if old_dims is not None else []
+        if not fit.cost < fit.start_cost or max(changes, default=0.0) < REFIT_MIN_CHANGE:
+            return
+        old = self.tracker
+        assert old is not None and self.initialisation is not None
+        colour = old.colour if (old.colour is None or len(old.colour.vertex_class)
+                                == model.n_vertices) else None
+        tracker = Tracker(model, old.current, self.settings.tracker, self.rng, colour)
+        tracker.previous = old.previous
+        tracker.lost_run = old.lost_run
+        self.tracker = tracker
+        self.initialisation = replace(self.initialisation, model=model)
+        self.refit = fit
+        self.refit_frame = frame
 
     def _start_background(self, voxels: np.ndarray, colours: np.ndarray | None) -> None:
         if self._job is not None:
@@ -424,6 +551,9 @@ class FrameTracker:
             colour_model = ColourModel.from_initialisation(
                 ini.model, ini.params, voxels, colours, self.rng, self.settings.colour_settings)
         tracker = Tracker(ini.model, ini.params, self.settings.tracker, self.rng, colour_model)
+        # The shape refit's first frame (read by the tracking thread only once this
+        # attempt's outcome is taken up).
+        self._refit_store["init"] = (0.0, np.array(voxels, copy=True), ini.params.copy())
         return ini, tracker
 
     def _try_initialise(self, frame: int, voxels: np.ndarray,
