@@ -21,11 +21,14 @@ from workers.tracker.sampling import (
     StochasticSampler,
 )
 from workers.tracker.tracker import (
+    LIMBS,
     FrameResult,
     Tracker,
     TrackerSettings,
     TrajectorySmoother,
     final_step_scale,
+    limb_alternatives,
+    prediction_gains,
     smooth_trajectory,
 )
 
@@ -319,7 +322,8 @@ def test_colour_model_selects_voxels_of_the_vertex_colour(model: BodyModel) -> N
 
     _, nearest = cKDTree(points).query(voxels)
     colours = np.where(arm[nearest][:, None], [[0, 200, 0]], [[0, 0, 200]]).astype(np.uint8)
-    cm = ColourModel.from_initialisation(model, truth, voxels, colours, np.random.default_rng(0))
+    cm = ColourModel.from_initialisation(model, truth, voxels, colours, np.random.default_rng(0),
+                                         ColourSettings(max_drift=math.inf))
     sel = cm.selection(colours)
     hand = model.vertices_of_part("l_hand")[0]
     torso = model.vertices_of_part("torso")[0]
@@ -338,3 +342,109 @@ def test_yuv_of_grey_has_no_chroma() -> None:
     yuv = bgr_to_yuv([[128, 128, 128], [255, 255, 255]])
     np.testing.assert_allclose(yuv[:, 1:], 0.0, atol=1e-3)
     np.testing.assert_allclose(yuv[:, 0], [128, 255], atol=1e-3)
+
+
+def test_colour_update_ignores_outliers_and_bounds_the_drift() -> None:
+    cov = np.diag([100.0, 25.0, 25.0])
+    mean = np.array([120.0, 0.0, 0.0])
+
+    def colour_model(update_threshold: float = math.inf, max_drift: float = 0.25) -> ColourModel:
+        return ColourModel(np.zeros(4, dtype=np.int64), mean[None], cov[None],
+                           ColourSettings(alpha=0.5, update_threshold=update_threshold,
+                                          max_drift=max_drift))
+
+    # Two matches: one at the mean's colour, one far out (squared Mahalanobis 36 in U).
+    yuv_wanted = np.array([[120.0, 0.0, 0.0], [120.0, 30.0, 0.0]])
+    bgr = np.linalg.solve(np.array([[0.114, 0.587, 0.299],
+                                    [0.492 * 0.886, -0.492 * 0.587, -0.492 * 0.299],
+                                    [-0.877 * 0.114, -0.877 * 0.587, 0.877 * 0.701]]),
+                          yuv_wanted.T).T
+    yuv = bgr_to_yuv(bgr)
+    np.testing.assert_allclose(yuv, yuv_wanted, atol=1e-9)
+    ids = np.array([0, 1])
+    plain = colour_model(max_drift=math.inf)
+    plain.update(ids, bgr)
+    np.testing.assert_allclose(plain.means[0], 0.5 * mean + 0.5 * yuv.mean(axis=0))
+    # Inliers only: the outlier (36 > 9) is left out, the inlier is the mean itself.
+    robust = colour_model(update_threshold=9.0, max_drift=math.inf)
+    robust.update(ids, bgr)
+    np.testing.assert_allclose(robust.means[0], mean, atol=1e-9)
+    # Only outliers: no update at all.
+    robust.update(ids[1:], bgr[1:])
+    np.testing.assert_allclose(robust.means[0], mean, atol=1e-9)
+    # Bounded drift: repeated pulls towards U = 30 stop at squared Mahalanobis 1 (U = 5).
+    bounded = colour_model(max_drift=1.0)
+    for _ in range(20):
+        bounded.update(ids[1:], bgr[1:])
+    np.testing.assert_allclose(bounded.means[0], [120.0, 5.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(bounded.initial_means[0], mean)
+    with pytest.raises(ValueError):
+        ColourSettings(max_drift=-1.0)
+
+
+def test_limb_alternatives_twist_about_the_upper_bone(model: BodyModel) -> None:
+    params = sk.spread_arms_params()
+    params[sk.PARAM_NAMES.index("r_elbow")] = 1.2
+    previous = sk.rest_params()
+    limb = next(limb for limb in LIMBS if limb.name == "r_arm")
+    alts = limb_alternatives(params, previous, limb, twist=0.6)
+    assert len(alts) == 5
+    free = limb.free
+    assert np.count_nonzero(free) == 4
+    for a in alts:
+        np.testing.assert_array_equal(a[~free], params[~free])
+    np.testing.assert_array_equal(alts[0][free], 0.0)
+    np.testing.assert_array_equal(alts[1][free], previous[free])
+    assert alts[2][limb.hinge] == 0.0
+    elbow = sk.ALL_JOINTS.index("r_elbow")
+    wrist = sk.ALL_JOINTS.index("r_wrist")
+    base = model.joint_array(params)
+    for a in alts[3:]:
+        joints = model.joint_array(a)
+        # The upper arm keeps its direction (the elbow stays), the bent forearm swings.
+        np.testing.assert_allclose(joints[elbow], base[elbow], atol=1e-9)
+        assert np.linalg.norm(joints[wrist] - base[wrist]) > 0.05
+
+
+def test_limb_retry_recovers_a_limb_in_the_wrong_minimum(model: BodyModel) -> None:
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    tracker = Tracker(model, truth, TrackerSettings(limb_retry=True),
+                      rng=np.random.default_rng(0))
+    assert not tracker.track(1, voxels, VOXEL).lost
+    assert set(tracker.limb_level) == {limb.name for limb in LIMBS}
+    leg = next(limb for limb in LIMBS if limb.name == "r_leg")
+    wrong = truth.copy()
+    wrong[leg.hinge] = 1.4                          # the knee bent while the true leg is straight
+    objective = tracker.objective(voxels, VOXEL)
+    before = tracker.limb_cost(objective, wrong, leg)
+    fixed, iterations = tracker.retry_limbs(objective, wrong)
+    assert iterations > 0 and tracker.retries >= 1
+    assert tracker.limb_cost(objective, fixed, leg) < before
+    ankle = sk.ALL_JOINTS.index("r_ankle")
+    assert np.linalg.norm(model.joint_array(wrong)[ankle] - model.joint_array(truth)[ankle]) > 0.3
+    assert np.linalg.norm(model.joint_array(fixed)[ankle] - model.joint_array(truth)[ankle]) < 0.04
+    # A limb that fits keeps its parameters: no trigger, nothing spent.
+    same, spent = tracker.retry_limbs(objective, truth)
+    np.testing.assert_array_equal(same, truth)
+    assert spent == 0
+
+
+def test_prediction_extrapolates_the_legs_with_their_own_gain(model: BodyModel) -> None:
+    settings = TrackerSettings(prediction_damping=0.5, leg_prediction_damping=1.0)
+    tracker = Tracker(model, sk.rest_params(), settings, rng=np.random.default_rng(0))
+    previous = sk.rest_params()
+    current = previous.copy()
+    knee = sk.PARAM_NAMES.index("r_knee")
+    elbow = sk.PARAM_NAMES.index("r_elbow")
+    hip_flexion = sk.R_HIP.start
+    current[[knee, elbow, hip_flexion]] = [0.4, 0.4, 0.1]
+    current[0] = 0.02
+    tracker.previous, tracker.current = previous, current
+    predicted = tracker.predict()
+    # Legs at full velocity, everything else at half.
+    np.testing.assert_allclose(predicted[[knee, hip_flexion]], [0.8, 0.2])
+    np.testing.assert_allclose(predicted[[elbow, 0]], [0.6, 0.03])
+    gains = prediction_gains(settings)
+    assert np.count_nonzero(gains == 1.0) == 8
+    np.testing.assert_allclose(prediction_gains(TrackerSettings()), 0.5)

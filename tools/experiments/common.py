@@ -59,18 +59,20 @@ class RunResult:
 
 
 def run_take(take_path: Path, colour: bool = True, seed: int = 0, refine_shape: bool = True,
-             **tracker: Any) -> RunResult:
+             colour_settings: dict[str, Any] | None = None, **tracker: Any) -> RunResult:
     """Run the one-process pipeline on a take with tracker overrides; score against its truth."""
     import json
 
     from service import skeleton as sk
     from service.take import Take
+    from workers.tracker.colour import ColourSettings
     from workers.tracker.pipeline import PipelineSettings, TakePipeline
     from workers.tracker.tracker import TrackerSettings
 
     take = Take.open(take_path)
     settings = PipelineSettings(colour=colour, seed=seed, refine_shape=refine_shape,
-                                tracker=TrackerSettings(**tracker))
+                                tracker=TrackerSettings(**tracker),
+                                colour_settings=ColourSettings(**(colour_settings or {})))
     pipeline = TakePipeline(take, settings)
     truth = {}
     with open(take_path / "truth.jsonl") as f:

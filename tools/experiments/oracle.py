@@ -13,7 +13,7 @@ Usage::
 
     NUMBA_NUM_THREADS=1 python tools/experiments/oracle.py bench_turn_4cam_120,bench_turn_8cam_120
         [--set '{"final_iterations": 0}'] [--smd '{"average_last": 1}'] [--seeds 0,1] [--real]
-        [--no-color]
+        [--no-color] [--colour '{"max_drift": 1.0}']
 
 Take names are folders of ``$HULLTRACK_EXPERIMENTS`` (written by benchmarks.py).
 """
@@ -65,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0")
     parser.add_argument("--real", action="store_true", help="the pipeline's own initialisation")
     parser.add_argument("--no-color", action="store_true")
+    parser.add_argument("--colour", default="{}", help="ColourSettings overrides, JSON")
     args = parser.parse_args(argv)
 
     from service import skeleton as sk
@@ -87,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         rows: list[dict[str, float]] = []
         dz: list[float] = []
         for seed in seeds:
-            run = run_take(take, colour=not args.no_color, seed=seed, **overrides)
+            run = run_take(take, colour=not args.no_color, seed=seed,
+                           colour_settings=json.loads(args.colour), **overrides)
             rows.append(run.summary())
             if not args.real:
                 model = BodyModel(dims)
@@ -98,10 +100,11 @@ def main(argv: list[str] | None = None) -> int:
         s = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         worst = max(r["max"] for r in rows)
         z = f", dz {1e3 * np.mean(dz):+.1f} mm" if dz else ""
-        print(f"{name} {args.set} {args.smd or ''}: mean {fmt(s['mean'])} "
+        print(f"{name} {args.set} {args.smd or ''} {args.colour}: mean {fmt(s['mean'])} "
               f"median {fmt(s['median'])} p95 {fmt(s['p95'])} max {fmt(worst, 0)} "
               f"lost {s['lost']:.1f}{z} "
-              f"(per seed {[round(r['mean'], 1) for r in rows]})", flush=True)
+              f"(per seed mean/max {[(round(r['mean'], 1), round(r['max'])) for r in rows]})",
+              flush=True)
     return 0
 
 

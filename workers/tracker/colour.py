@@ -17,7 +17,9 @@ the selection is the ``compatible`` (M, C) table of
 means are updated (eq. 7) as ``mu <- (1 - alpha) mu + alpha c`` with ``c``
 the mean colour of the voxels matched by the cluster's samples at the last
 iteration (one update per cluster and frame: the clusters, not the vertices,
-carry the models, as the paper does). The covariances are not updated.
+carry the models, as the paper does), optionally from the inliers only
+(``update_threshold``), and each mean stays within ``max_drift`` (squared
+Mahalanobis distance) of its initial value. The covariances are not updated.
 
 Colours: BGR uint8 in (as OpenCV and the texturer give them); YUV in grey
 levels (BT.601: Y in 0..255, U and V centred on 0).
@@ -100,12 +102,25 @@ class ColourSettings:
         Squared Mahalanobis distance below which a voxel is compatible.
     min_sigma : tuple of 3 floats
         Floors of the per-channel standard deviations (Y, U, V), grey levels.
+    update_threshold : float
+        Only matched colours whose squared Mahalanobis distance to their cluster is
+        below this enter the mean's update (the inliers); ``inf`` = every match
+        (each is already below ``threshold``).
+    max_drift : float
+        Bound on the squared Mahalanobis distance (under the cluster's covariance)
+        of an updated mean from its initial mean; an update that would go further
+        is pulled back along the line to the bound. ``inf`` = unbounded (the
+        paper's eq. 7). Default 0.25 (half a standard deviation): unbounded, the
+        means drifted on ``turn`` (4 cameras, seeds 0-7: 33.5 mm mean limb-joint
+        error unbounded, 30.4 with 0.25; docs/tracker.md).
     """
 
     clusters: int = 6
     alpha: float = 0.1
     threshold: float = 16.27
     min_sigma: tuple[float, float, float] = (30.0, 8.0, 8.0)
+    update_threshold: float = float("inf")
+    max_drift: float = 0.25
 
     def __post_init__(self) -> None:
         if self.clusters < 1:
@@ -114,6 +129,10 @@ class ColourSettings:
             raise ValueError(f"alpha must lie in [0, 1], got {self.alpha}")
         if not self.threshold > 0.0:
             raise ValueError("threshold must be positive")
+        if not self.update_threshold > 0.0:
+            raise ValueError("update_threshold must be positive")
+        if not self.max_drift >= 0.0:
+            raise ValueError("max_drift must be non-negative")
 
 
 class ColourModel:
@@ -136,6 +155,7 @@ class ColourModel:
         self.covariances = np.array(covariances, dtype=np.float64)
         self.settings = settings
         self._inverse = np.linalg.inv(self.covariances)
+        self.initial_means = self.means.copy()
 
     @property
     def n_clusters(self) -> int:
@@ -209,15 +229,48 @@ class ColourModel:
         return ColourSelection(self.vertex_class, np.ascontiguousarray(compatible))
 
     def update(self, vertex_ids: Any, matched_colours: Any) -> None:
-        """Eq. (7) for each cluster with the mean BGR colour its samples matched."""
+        """Eq. (7) for each cluster with the mean BGR colour its samples matched.
+
+        Parameters
+        ----------
+        vertex_ids : ndarray of int, shape (N,)
+            Model vertices of the matched samples.
+        matched_colours : ndarray of uint8, shape (N, 3)
+            BGR colours of the voxels they matched.
+
+        Notes
+        -----
+        Only inliers (squared Mahalanobis distance to the cluster's current model
+        below ``update_threshold``) are averaged, and the new mean is kept within
+        ``max_drift`` (squared Mahalanobis) of the initial mean: the matched colours
+        are the compatible ones closest in space, so their mean is biased towards
+        whatever the neighbouring garments look like, and without a bound the means
+        random-walk over the frames.
+        """
         ids = np.asarray(vertex_ids, dtype=np.int64)
         if ids.size == 0:
             return
         yuv = bgr_to_yuv(matched_colours)
+        if len(yuv) != len(ids):
+            raise ValueError(f"matched_colours must have shape ({len(ids)}, 3), "
+                             f"got {np.shape(matched_colours)}")
         classes = self.vertex_class[ids]
-        a = self.settings.alpha
+        s = self.settings
         for c in np.unique(classes):
-            self.means[c] = (1.0 - a) * self.means[c] + a * yuv[classes == c].mean(axis=0)
+            members = yuv[classes == c]
+            if np.isfinite(s.update_threshold):
+                diff = members - self.means[c]
+                d2 = np.einsum("mi,ij,mj->m", diff, self._inverse[c], diff)
+                members = members[d2 < s.update_threshold]
+                if not len(members):
+                    continue
+            mu = (1.0 - s.alpha) * self.means[c] + s.alpha * members.mean(axis=0)
+            if np.isfinite(s.max_drift):
+                step = mu - self.initial_means[c]
+                d2 = float(step @ self._inverse[c] @ step)
+                if d2 > s.max_drift:
+                    mu = self.initial_means[c] + step * np.sqrt(s.max_drift / d2)
+            self.means[c] = mu
 
 
 __all__ = ["ColourModel", "ColourSettings", "bgr_to_yuv", "kmeans"]

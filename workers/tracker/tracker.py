@@ -130,6 +130,11 @@ class TrackerSettings:
         surface.
     prediction_damping : float
         k of the constant-velocity prediction (0: none, 1: full velocity).
+    leg_prediction_damping : float or None
+        k for the legs' parameters (hips and knees); None: ``prediction_damping``.
+        A swinging leg moves fast (0.1 rad of hip and 0.3 rad of knee per frame in
+        ``walk_circle``) and a damped prediction leaves it behind, while more
+        velocity on the torso and arms overshoots in ``turn`` (docs/tracker.md).
     max_distance : float
         Samples farther from every voxel are unmatched, metres.
     lost_cost : float
@@ -140,6 +145,19 @@ class TrackerSettings:
         Samples per part of the lost-track check.
     smoothing_width : int
         Odd width of the output's moving average (1: off).
+    limb_retry : bool
+        Per-limb failure check and re-search (:func:`limb_alternatives`): after
+        the stages, every arm and leg whose cost on a fixed check sample exceeds
+        ``retry_ratio`` times its recent level (and ``retry_min_cost``) is refitted
+        from a few alternative starts, and the one with the lowest check cost kept.
+    retry_ratio : float
+        Trigger: the limb's check cost over its running level.
+    retry_min_cost : float
+        Trigger: the limb's check cost must also exceed this (metres).
+    retry_iterations : int
+        Iterations of each alternative's limb-only refit.
+    retry_quota : int
+        Check samples per part of a limb (fixed sample).
     limits : JointLimits, optional
     """
 
@@ -154,11 +172,17 @@ class TrackerSettings:
     surface_offset: float = 0.5
     inside_weight: float = 1.0
     prediction_damping: float = 0.5
+    leg_prediction_damping: float | None = None
     max_distance: float = 0.15
     lost_cost: float = 0.04
     lost_coverage: float = 0.6
     check_quota: int = 6
     smoothing_width: int = 5
+    limb_retry: bool = False
+    retry_ratio: float = 1.5
+    retry_min_cost: float = 0.015
+    retry_iterations: int = 10
+    retry_quota: int = 12
     limits: JointLimits | None = None
 
     def __post_init__(self) -> None:
@@ -174,6 +198,9 @@ class TrackerSettings:
                              f"got {self.smoothing_width}")
         if not 0.0 <= self.prediction_damping <= 1.0:
             raise ValueError("prediction_damping must lie in [0, 1]")
+        if self.leg_prediction_damping is not None and not (
+                0.0 <= self.leg_prediction_damping <= 1.0):
+            raise ValueError("leg_prediction_damping must lie in [0, 1]")
         if self.final_iterations < 0:
             raise ValueError("final_iterations must be non-negative")
         if self.final_torso_scale is not None and not self.final_torso_scale > 0.0:
@@ -183,6 +210,10 @@ class TrackerSettings:
                              f"got {self.surface_offset}")
         if not 0.0 <= self.inside_weight <= 1.0:
             raise ValueError(f"inside_weight must lie in [0, 1], got {self.inside_weight}")
+        if not self.retry_ratio > 0.0 or not self.retry_min_cost >= 0.0:
+            raise ValueError("retry_ratio must be positive and retry_min_cost non-negative")
+        if self.retry_iterations < 1 or self.retry_quota < 1:
+            raise ValueError("retry_iterations and retry_quota must be at least 1")
 
 
 @dataclass(frozen=True)
@@ -211,6 +242,102 @@ class FrameResult:
     iterations: int
     lost: bool
     ms: float
+
+
+@dataclass(frozen=True)
+class Limb:
+    """An arm or a leg for the per-limb failure check.
+
+    Attributes
+    ----------
+    name : str
+    parts : tuple of str
+        Its body parts (proximal to distal).
+    ball : slice
+        Its shoulder or hip axis-angle parameters (3).
+    hinge : int
+        Its elbow or knee parameter.
+    """
+
+    name: str
+    parts: tuple[str, ...]
+    ball: slice
+    hinge: int
+
+    @property
+    def free(self) -> NDArray[np.bool_]:
+        """The limb's 4 parameters as a (24,) mask."""
+        mask = np.zeros(sk.N_PARAMS, dtype=bool)
+        mask[self.ball] = True
+        mask[self.hinge] = True
+        return mask
+
+
+LIMBS: tuple[Limb, ...] = (
+    Limb("l_arm", ("l_upper_arm", "l_forearm", "l_hand"), sk.L_SHOULDER,
+         sk.PARAM_NAMES.index("l_elbow")),
+    Limb("r_arm", ("r_upper_arm", "r_forearm", "r_hand"), sk.R_SHOULDER,
+         sk.PARAM_NAMES.index("r_elbow")),
+    Limb("l_leg", ("l_thigh", "l_shank", "l_foot"), sk.L_HIP, sk.PARAM_NAMES.index("l_knee")),
+    Limb("r_leg", ("r_thigh", "r_shank", "r_foot"), sk.R_HIP, sk.PARAM_NAMES.index("r_knee")),
+)
+
+
+def limb_alternatives(params: Any, previous: Any, limb: Limb,
+                      twist: float = 0.6) -> list[F64]:
+    """Alternative starts (24,) for re-fitting one limb, the rest of ``params`` kept.
+
+    Parameters
+    ----------
+    params : ndarray, shape (24,)
+        The fitted pose.
+    previous : ndarray, shape (24,)
+        The previous frame's pose (its limb parameters are one alternative).
+    limb : Limb
+    twist : float
+        Radians the limb is turned about its own (upper) bone, both ways.
+
+    Returns
+    -------
+    list of ndarray, shape (24,)
+        The limb at rest (its 4 parameters 0: hanging straight down from the
+        torso); the previous frame's limb; the hinge straightened (0 rad); the
+        ball joint twisted by ``+-twist`` about the upper bone (the rotation
+        composed on the right with a turn about the bone's rest axis, local z,
+        so the bone's direction is unchanged). Not yet projected onto the limits.
+    """
+    p = np.asarray(params, dtype=np.float64)
+    rest = p.copy()
+    rest[limb.ball] = 0.0
+    rest[limb.hinge] = 0.0
+    out = [rest]
+    prev = p.copy()
+    prev[limb.ball] = np.asarray(previous, dtype=np.float64)[limb.ball]
+    prev[limb.hinge] = previous[limb.hinge]
+    out.append(prev)
+    straight = p.copy()
+    straight[limb.hinge] = 0.0
+    out.append(straight)
+    rotation = sk.rotation_matrix(p[limb.ball])
+    for sign in (1.0, -1.0):
+        q = p.copy()
+        q[limb.ball] = sk.axis_angle(rotation @ sk.rot_z(sign * twist))
+        out.append(q)
+    return out
+
+
+#: The legs' parameters (hips and knees) as a (24,) mask.
+LEG_PARAMS = np.zeros(sk.N_PARAMS, dtype=bool)
+LEG_PARAMS[sk.L_HIP] = LEG_PARAMS[sk.R_HIP] = True
+LEG_PARAMS[[sk.PARAM_NAMES.index("l_knee"), sk.PARAM_NAMES.index("r_knee")]] = True
+
+
+def prediction_gains(settings: TrackerSettings) -> F64:
+    """Velocity gains (24,) of the prediction: ``prediction_damping``, the legs' their own."""
+    gains = np.full(sk.N_PARAMS, settings.prediction_damping)
+    if settings.leg_prediction_damping is not None:
+        gains[LEG_PARAMS] = settings.leg_prediction_damping
+    return gains
 
 
 def final_step_scale(settings: TrackerSettings) -> F64:
@@ -273,6 +400,13 @@ class Tracker:
                                     s.rules.min_junction_distance)
         self._check_sampler = DeterministicSampler(model, check_rules)
         self._check_rng = np.random.default_rng(12345)
+        retry_rules = SamplingRules({p: s.retry_quota for l in LIMBS for p in l.parts},
+                                    s.rules.min_junction_distance)
+        self._retry_sampler = DeterministicSampler(model, retry_rules)
+        self._retry_rng = np.random.default_rng(54321)
+        # Running level (metres) of each limb's check cost over the good frames.
+        self.limb_level: dict[str, float] = {}
+        self.retries = 0
         p0 = constrain(initial_params, s.limits)
         self.current: F64 = p0
         self.previous: F64 | None = None
@@ -282,8 +416,8 @@ class Tracker:
         """The predicted parameters (24,) of the next frame."""
         if self.previous is None or self.lost_run:
             return self.current.copy()
-        k = self.settings.prediction_damping
-        return constrain(self.current + k * (self.current - self.previous), self.settings.limits)
+        return constrain(self.current + prediction_gains(self.settings)
+                         * (self.current - self.previous), self.settings.limits)
 
     def reset(self, params: Any) -> None:
         """Restart from ``params`` (24,) (re-initialisation), forgetting the velocity."""
@@ -358,6 +492,9 @@ class Tracker:
                                                       s.final_iterations)
             params, limbs = final.params, final
             iterations += final.iterations
+        if s.limb_retry:
+            params, extra = self.retry_limbs(objective, params)
+            iterations += extra
         check = objective.evaluate(params, self._check_sampler.draw(self._check_rng, ALL_PARTS))
         if check.cost > s.lost_cost or check.coverage < s.lost_coverage:
             self.lost_run += 1
@@ -372,6 +509,51 @@ class Tracker:
         ms = (time.perf_counter() - t0) * 1e3
         return FrameResult(frame, params.copy(), check.cost, check.coverage, iterations,
                            False, ms)
+
+    def limb_cost(self, objective: Objective, params: Any, limb: Limb) -> float:
+        """Mean distance (metres) of the limb's fixed check sample at ``params``."""
+        ids = self._retry_sampler.draw(self._retry_rng, limb.parts)
+        return objective.evaluate(params, ids).cost
+
+    def retry_limbs(self, objective: Objective, params: F64) -> tuple[F64, int]:
+        """The per-limb failure check and re-search (``TrackerSettings.limb_retry``).
+
+        Parameters
+        ----------
+        objective : Objective
+            The frame's objective.
+        params : ndarray, shape (24,)
+            The pose after the stages.
+
+        Returns
+        -------
+        params : ndarray, shape (24,)
+            The pose with every triggered limb replaced by its best alternative
+            (by the limb's fixed check sample; the fitted limb is kept unless an
+            alternative is strictly better).
+        iterations : int
+            Iterations spent on the alternatives.
+        """
+        s = self.settings
+        iterations = 0
+        for limb in LIMBS:
+            cost = self.limb_cost(objective, params, limb)
+            level = self.limb_level.get(limb.name)
+            if level is not None and cost > max(s.retry_min_cost, s.retry_ratio * level):
+                self.retries += 1
+                best, best_cost = params, cost
+                for start in limb_alternatives(params, self.current, limb):
+                    res = self.optimizer.minimise(objective, constrain(start, s.limits),
+                                                  limb.free, limb.parts, self.sampler,
+                                                  self.rng, s.retry_iterations)
+                    iterations += res.iterations
+                    c = self.limb_cost(objective, res.params, limb)
+                    if c < best_cost:
+                        best, best_cost = res.params, c
+                params, cost = best, best_cost
+            # The level follows the limb slowly, so a failure does not become the norm.
+            self.limb_level[limb.name] = cost if level is None else 0.8 * level + 0.2 * cost
+        return params, iterations
 
     def _update_colour(self, limbs: OptimiseResult, torso: OptimiseResult,
                        voxel_colours: Any) -> None:
