@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hulls import LIMB_INDEX, VOXEL, perfect_hull
 
 from service import skeleton as sk
 from workers.tracker.init import (
@@ -27,24 +28,10 @@ from workers.tracker.model import BodyModel
 from workers.tracker.pipeline import FrameTracker, PipelineSettings
 from workers.tracker.tracker import TrackerSettings
 
-VOXEL = 0.02
-LIMB_INDEX = [sk.ALL_JOINTS.index(j) for j in sk.LIMB_JOINTS]
-
 
 @pytest.fixture(scope="module")
 def model() -> BodyModel:
     return BodyModel()
-
-
-def voxelise(points: np.ndarray, size: float = VOXEL) -> np.ndarray:
-    """Centres (float32) of the voxels of edge ``size`` that contain any of ``points``."""
-    q = np.unique(np.floor(points / size).astype(np.int64), axis=0)
-    return ((q + 0.5) * size).astype(np.float32)
-
-
-def perfect_hull(model: BodyModel, params: np.ndarray) -> np.ndarray:
-    """Surface voxels made of the model's own surface vertices at ``params``."""
-    return voxelise(model.skin(params, np.flatnonzero(model.surface_mask)))
 
 
 def limb_error(model: BodyModel, params: np.ndarray, truth_model: BodyModel,
