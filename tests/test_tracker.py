@@ -26,10 +26,15 @@ from workers.tracker.tracker import (
     Tracker,
     TrackerSettings,
     TrajectorySmoother,
+    end_extent,
     final_step_scale,
+    hull_target,
     limb_alternatives,
     prediction_gains,
+    reach_with_extreme,
     smooth_trajectory,
+    two_link_ik,
+    unexplained_voxels,
 )
 
 VOXEL = 0.02
@@ -448,3 +453,76 @@ def test_prediction_extrapolates_the_legs_with_their_own_gain(model: BodyModel) 
     gains = prediction_gains(settings)
     assert np.count_nonzero(gains == 1.0) == 8
     np.testing.assert_allclose(prediction_gains(TrackerSettings()), 0.5)
+
+
+def test_two_link_ik_reaches_a_reachable_target_exactly(model: BodyModel) -> None:
+    rng = np.random.default_rng(3)
+    for limb in LIMBS:
+        start = sk.spread_arms_params((0.2, -0.1, 0.0))
+        start[sk.TORSO_R] = (0.1, -0.2, 0.7)
+        start[limb.hinge] = 0.5
+        end = sk.ALL_JOINTS.index(limb.joints[2])
+        for _ in range(5):
+            # A target made by a known, different pose of the limb is within reach.
+            pose = start.copy()
+            pose[limb.ball] += rng.uniform(-0.5, 0.5, 3)
+            pose[limb.hinge] = rng.uniform(0.2, 1.8)
+            target = model.joint_array(pose)[end]
+            solved = two_link_ik(model, start, limb, target)
+            np.testing.assert_allclose(model.joint_array(solved)[end], target, atol=1e-9)
+            np.testing.assert_allclose(solved[limb.hinge], pose[limb.hinge], atol=1e-9)
+            np.testing.assert_array_equal(solved[~limb.free], start[~limb.free])
+    # Out of reach: the limb straightens and points at the target.
+    leg = next(limb for limb in LIMBS if limb.name == "l_leg")
+    start = sk.rest_params()
+    start[leg.hinge] = 1.0
+    joints = model.joint_array(start)
+    hip = joints[sk.ALL_JOINTS.index("l_hip")]
+    far = hip + np.array([0.0, 3.0, -3.0])
+    solved = two_link_ik(model, start, leg, far)
+    assert abs(solved[leg.hinge]) < 1e-6
+    ankle = model.joint_array(solved)[sk.ALL_JOINTS.index("l_ankle")]
+    direction = (ankle - hip) / np.linalg.norm(ankle - hip)
+    np.testing.assert_allclose(direction, (far - hip) / np.linalg.norm(far - hip), atol=1e-9)
+
+
+def test_unexplained_voxels_against_brute_force() -> None:
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-0.3, 0.3, (400, 3))
+    voxels = rng.uniform(-0.4, 0.4, (300, 3))
+    got = unexplained_voxels(points, voxels, 0.05)
+    distances = np.linalg.norm(voxels[:, None, :] - points[None, :, :], axis=2).min(axis=1)
+    np.testing.assert_array_equal(got, distances > 0.05)
+    assert 0 < got.sum() < len(voxels)
+    with pytest.raises(ValueError):
+        unexplained_voxels(points, voxels, 0.0)
+
+
+def test_hull_proposal_recovers_a_wrongly_bent_leg(model: BodyModel) -> None:
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    leg = next(limb for limb in LIMBS if limb.name == "r_leg")
+    wrong = truth.copy()
+    wrong[leg.hinge] = 1.4                          # the knee bent while the true leg is straight
+    settings = TrackerSettings(hull_proposals=True)
+    tracker = Tracker(model, wrong, settings, rng=np.random.default_rng(0))
+    objective = tracker.objective(voxels, VOXEL)
+    unexplained = tracker.unexplained(voxels, VOXEL, wrong)
+    assert unexplained.sum() > 50 and tracker.unexplained(voxels, VOXEL, truth).sum() == 0
+    # The extreme point is the true foot's (its toes), and the limb set to it has the true ankle.
+    ankle = sk.ALL_JOINTS.index("r_ankle")
+    point, size = hull_target(model.joint_array(wrong), voxels, VOXEL, unexplained, leg,
+                              settings.proposal_min_voxels, end_extent(model, leg))
+    assert point is not None and size >= settings.proposal_min_voxels
+    toe = model.joint_array(truth)[sk.ALL_JOINTS.index("r_toe")]
+    assert np.linalg.norm(point - toe) < 0.06
+    start = reach_with_extreme(model, wrong, leg, point)
+    assert np.linalg.norm(model.joint_array(start)[ankle] - model.joint_array(truth)[ankle]) < 0.03
+    fixed, iterations = tracker.propose_limbs(objective, voxels, VOXEL, wrong)
+    assert iterations > 0 and tracker.proposals_accepted == 1
+    assert np.linalg.norm(model.joint_array(wrong)[ankle] - model.joint_array(truth)[ankle]) > 0.3
+    assert np.linalg.norm(model.joint_array(fixed)[ankle] - model.joint_array(truth)[ankle]) < 0.04
+    # A pose that explains the hull is left alone: nothing unexplained, nothing spent.
+    same, spent = tracker.propose_limbs(objective, voxels, VOXEL, truth)
+    np.testing.assert_array_equal(same, truth)
+    assert spent == 0

@@ -13,12 +13,15 @@ start with 2 s of the spread-arms pose blended in by ``hulltrack synth``.
 Usage::
 
     NUMBA_NUM_THREADS=1 python tools/experiments/benchmarks.py [--frames 120] [--cameras 4,8]
-        [--motions turn,kick,...] [--bvh 02_01,05_06] [--seeds 1]
+        [--motions turn,kick,...] [--bvh 02_01,05_06] [--seeds 1] [--set '{"hull_proposals": true}']
+
+The last column counts the seeds whose worst joint error exceeds 150 mm (issue 4's bound).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -40,7 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--motions", default=MOTIONS)
     parser.add_argument("--bvh", default="02_01,05_06")
     parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--set", default="{}", help="TrackerSettings overrides, JSON")
     args = parser.parse_args(argv)
+    overrides = json.loads(args.set)
     jobs: list[tuple[str, int, tuple[str, ...]]] = []
     for n in (int(c) for c in args.cameras.split(",")):
         for motion in filter(None, args.motions.split(",")):
@@ -53,20 +58,22 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 print(f"(skipping {clip}: {path} not found)")
     print(f"320x240, {args.frames} frames per motion ({args.bvh_frames} per clip), "
-          f"{args.seeds} seed(s), default settings\n")
+          f"{args.seeds} seed(s), settings: defaults {args.set}\n")
     print("| take | cameras | mean (mm) | median (mm) | p95 (mm) | max (mm) | lost frames "
-          "| track ms (median) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| track ms (median) | seeds > 150 mm |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, n, synth_args in jobs:
         tag = name.replace(" ", "_")
         take = synth(f"bench_{tag}_{n}cam_{synth_args[-1]}", *synth_args, "--cameras", str(n),
                      "--size", "320x240")
-        rows = [run_take(take, seed=seed).summary() for seed in range(args.seeds)]
+        rows = [run_take(take, seed=seed, **overrides).summary() for seed in range(args.seeds)]
         s = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         # The issue's bound is on any frame: the worst seed's maximum, not the mean of them.
         s["max"] = float(np.max([r["max"] for r in rows]))
+        over = sum(r["max"] > 150.0 for r in rows)
         print(f"| {name} | {n} | {fmt(s['mean'])} | {fmt(s['median'])} | {fmt(s['p95'])} "
-              f"| {fmt(s['max'], 0)} | {s['lost']:.0f} | {fmt(s['track_ms'])} |", flush=True)
+              f"| {fmt(s['max'], 0)} | {s['lost']:.0f} | {fmt(s['track_ms'])} | {over} |",
+              flush=True)
     return 0
 
 

@@ -26,6 +26,13 @@ One frame (paper Fig. 9 and section 4.4)
    below those, or the damping beyond 1e6.
 5. **Colour** (optional): the colour clusters' means are updated from the
    voxels matched at the last iteration (eq. 7, :mod:`workers.tracker.colour`).
+6. **Hull proposals** (``hull_proposals``): a leg whose check cost exceeds
+   1.25 times the other leg's (or, with ``proposal_cluster``, below whose hip
+   the hull voxels the model leaves unexplained form a large cluster) is set
+   by two-link inverse kinematics to the extreme point of those voxels,
+   refitted, and kept only when both its cost and the unexplained count drop
+   (:meth:`Tracker.propose_limbs`; it recovers a knee that stayed bent while
+   the true leg straightened, a local minimum no nearby start leaves).
 
 Every stage fits the model's surface offset outwards by ``surface_offset``
 voxels (half a voxel: what a surface voxel centre stands for,
@@ -69,6 +76,7 @@ from workers.tracker.colour import ColourModel
 from workers.tracker.limits import JointLimits, constrain
 from workers.tracker.lm import LevenbergMarquardt
 from workers.tracker.model import BodyModel
+from workers.tracker.nearest import DEFAULT_CELL_SIZE, VoxelGrid
 from workers.tracker.objective import Objective, local_normals, offset_model
 from workers.tracker.sampling import (
     LIMB_PARTS,
@@ -158,6 +166,39 @@ class TrackerSettings:
         Iterations of each alternative's limb-only refit.
     retry_quota : int
         Check samples per part of a limb (fixed sample).
+    hull_proposals : bool
+        Proposals from the hull (default on; :meth:`Tracker.propose_limbs`,
+        :func:`unexplained_voxels`, :func:`hull_target`, :func:`two_link_ik`):
+        after the stages, for a limb of ``proposal_limbs`` that triggers
+        (``proposal_ratio``, ``proposal_cluster``), hull voxels farther than
+        ``proposal_radius`` from every posed model surface vertex are clustered;
+        the largest cluster (at least ``proposal_min_voxels``) within reach of
+        the limb gives a target for the limb's extreme point, the limb is set to
+        it by inverse kinematics and refitted (``retry_iterations``), and the
+        refit is kept only when the limb's fixed check sample AND the count of
+        unexplained voxels both drop. Against the leg lost on ``walk_circle``
+        (docs/tracker.md).
+    proposal_radius : float
+        Metres; a voxel farther than this from every model surface vertex is
+        unexplained.
+    proposal_min_voxels : int
+        Smallest unexplained cluster (voxels) that triggers a proposal.
+    proposal_limbs : tuple of str
+        Names (:data:`LIMBS`) of the limbs that get proposals.
+    proposal_ratio : float
+        Trigger: a limb gets a proposal when its check cost exceeds this times
+        that of its partner (the other arm or leg) of the same frame, and
+        ``proposal_min_cost``; 0 always tries (when the other tests pass). A
+        ratio within the frame does not adapt to a slowly growing failure, as
+        a running level does.
+    proposal_min_cost : float
+        Trigger: metres.
+    proposal_cluster : int or None
+        Second trigger (None: off): the unexplained cluster near the limb has at
+        least this many voxels (the unexplained voxels are then found in every frame).
+    proposal_min_shift : float
+        Metres; a proposal whose end joint (wrist, ankle) lies closer than this
+        to the fit's is not refitted (it agrees with the fit).
     limits : JointLimits, optional
     """
 
@@ -183,6 +224,14 @@ class TrackerSettings:
     retry_min_cost: float = 0.015
     retry_iterations: int = 10
     retry_quota: int = 12
+    hull_proposals: bool = True
+    proposal_radius: float = 0.03
+    proposal_min_voxels: int = 20
+    proposal_limbs: tuple[str, ...] = ("l_leg", "r_leg")
+    proposal_ratio: float = 1.25
+    proposal_min_cost: float = 0.015
+    proposal_min_shift: float = 0.06
+    proposal_cluster: int | None = None
     limits: JointLimits | None = None
 
     def __post_init__(self) -> None:
@@ -214,6 +263,11 @@ class TrackerSettings:
             raise ValueError("retry_ratio must be positive and retry_min_cost non-negative")
         if self.retry_iterations < 1 or self.retry_quota < 1:
             raise ValueError("retry_iterations and retry_quota must be at least 1")
+        if not self.proposal_radius > 0.0 or self.proposal_min_voxels < 1:
+            raise ValueError("proposal_radius must be positive and proposal_min_voxels >= 1")
+        unknown = set(self.proposal_limbs) - {"l_arm", "r_arm", "l_leg", "r_leg"}
+        if unknown:
+            raise ValueError(f"proposal_limbs: unknown limbs {sorted(unknown)}")
 
 
 @dataclass(frozen=True)
@@ -257,12 +311,16 @@ class Limb:
         Its shoulder or hip axis-angle parameters (3).
     hinge : int
         Its elbow or knee parameter.
+    joints : tuple of str
+        Root, middle and end joint (shoulder, elbow, wrist or hip, knee, ankle),
+        then the extreme point of the distal part (hand tip or toe).
     """
 
     name: str
     parts: tuple[str, ...]
     ball: slice
     hinge: int
+    joints: tuple[str, str, str, str] = ("", "", "", "")
 
     @property
     def free(self) -> NDArray[np.bool_]:
@@ -273,13 +331,16 @@ class Limb:
         return mask
 
 
-LIMBS: tuple[Limb, ...] = (
-    Limb("l_arm", ("l_upper_arm", "l_forearm", "l_hand"), sk.L_SHOULDER,
-         sk.PARAM_NAMES.index("l_elbow")),
-    Limb("r_arm", ("r_upper_arm", "r_forearm", "r_hand"), sk.R_SHOULDER,
-         sk.PARAM_NAMES.index("r_elbow")),
-    Limb("l_leg", ("l_thigh", "l_shank", "l_foot"), sk.L_HIP, sk.PARAM_NAMES.index("l_knee")),
-    Limb("r_leg", ("r_thigh", "r_shank", "r_foot"), sk.R_HIP, sk.PARAM_NAMES.index("r_knee")),
+LIMBS: tuple[Limb, ...] = tuple(
+    Limb(f"{side}_{kind}", tuple(f"{side}_{p}" for p in parts), ball,
+         sk.PARAM_NAMES.index(f"{side}_{joints[1]}"),
+         tuple(f"{side}_{j}" for j in joints))  # type: ignore[arg-type]
+    for kind, parts, joints in (("arm", ("upper_arm", "forearm", "hand"),
+                                 ("shoulder", "elbow", "wrist", "hand")),
+                                ("leg", ("thigh", "shank", "foot"),
+                                 ("hip", "knee", "ankle", "toe")))
+    for side, ball in (("l", sk.L_SHOULDER if kind == "arm" else sk.L_HIP),
+                       ("r", sk.R_SHOULDER if kind == "arm" else sk.R_HIP))
 )
 
 
@@ -324,6 +385,225 @@ def limb_alternatives(params: Any, previous: Any, limb: Limb,
         q[limb.ball] = sk.axis_angle(rotation @ sk.rot_z(sign * twist))
         out.append(q)
     return out
+
+
+def two_link_ik(model: BodyModel, params: Any, limb: Limb, target: Any) -> F64:
+    """The limb's 4 parameters set so that its end joint (wrist or ankle) reaches ``target``.
+
+    The hinge (elbow or knee) gets the flexion at which the root-to-end
+    distance equals the target's (law of cosines; a target out of reach
+    straightens the limb, one too close folds it as far as the bones allow);
+    then the ball joint turns the whole limb by the smallest rotation about
+    the root that carries the end onto the target's direction, so the bend
+    plane stays as close as possible to that of ``params``. Nothing else
+    changes; the result is not projected onto the joint limits.
+
+    Parameters
+    ----------
+    model : BodyModel
+        Its skeleton gives the bone lengths.
+    params : ndarray, shape (24,)
+        The pose to start from.
+    limb : Limb
+    target : array_like, shape (3,)
+        World metres.
+
+    Returns
+    -------
+    ndarray, shape (24,)
+        The end joint lies exactly on ``target`` when it is within reach.
+    """
+    p = np.array(params, dtype=np.float64)
+    goal = np.asarray(target, dtype=np.float64)
+    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+        raise ValueError(f"target must be a finite (3,) point in metres, got {goal!r}")
+    root, middle, end = (sk.ALL_JOINTS.index(n) for n in limb.joints[:3])
+    joints = model.joint_array(p)
+    upper = float(np.linalg.norm(joints[middle] - joints[root]))
+    lower = float(np.linalg.norm(joints[end] - joints[middle]))
+    reach = float(np.linalg.norm(goal - joints[root]))
+    reach = min(max(reach, abs(upper - lower)), upper + lower)
+    cos_inner = (upper ** 2 + lower ** 2 - reach ** 2) / (2.0 * upper * lower)
+    p[limb.hinge] = math.pi - math.acos(min(1.0, max(-1.0, cos_inner)))
+    joints = model.joint_array(p)
+    have = joints[end] - joints[root]
+    want = goal - joints[root]
+    turn = _smallest_rotation(have, want)
+    torso = sk.rotation_matrix(p[sk.TORSO_R])
+    # The ball rotation lives in the body frame: world = torso @ ball.
+    p[limb.ball] = sk.axis_angle(torso.T @ turn @ torso @ sk.rotation_matrix(p[limb.ball]))
+    return p
+
+
+def _smallest_rotation(a: F64, b: F64) -> F64:
+    """The rotation (3, 3) of least angle taking direction ``a`` to direction ``b``."""
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na < 1e-12 or nb < 1e-12:
+        return np.eye(3)
+    u, v = a / na, b / nb
+    axis = np.cross(u, v)
+    s, c = float(np.linalg.norm(axis)), float(np.dot(u, v))
+    if s < 1e-12:
+        if c > 0.0:
+            return np.eye(3)
+        # Opposite directions: half a turn about any perpendicular axis.
+        axis = np.cross(u, np.eye(3)[int(np.argmin(np.abs(u)))])
+        s = float(np.linalg.norm(axis))
+    return sk.rotation_matrix(axis / s * math.atan2(s, c))
+
+
+def unexplained_voxels(surface_points: Any, voxels: Any, radius: float) -> NDArray[np.bool_]:
+    """Which voxels lie farther than ``radius`` from every posed model surface point.
+
+    Parameters
+    ----------
+    surface_points : array_like, shape (N, 3)
+        A dense set of posed model surface vertices, world metres (a spacing
+        well below ``radius``).
+    voxels : array_like, shape (M, 3)
+        Surface voxel centres, world metres.
+    radius : float
+        Metres.
+
+    Returns
+    -------
+    ndarray of bool, shape (M,)
+    """
+    if not radius > 0.0:
+        raise ValueError(f"radius must be a positive number of metres, got {radius!r}")
+    grid = VoxelGrid(surface_points, cell_size=max(DEFAULT_CELL_SIZE, radius))
+    index, _ = grid.nearest(voxels, max_distance=radius)
+    return index < 0
+
+
+def hull_target(joints: Any, voxels: Any, voxel_size: float, unexplained: Any, limb: Limb,
+                min_voxels: int, end_extent: float,
+                down: Any = None) -> tuple[F64 | None, int]:
+    """The limb's extreme point (hand tip or foot) as the unexplained hull voxels near it show it.
+
+    The unexplained voxels within the limb's reach of its root (the straight
+    limb's length plus ``end_extent`` and a voxel) are clustered by grid
+    connectivity (26 neighbours); the largest cluster's voxel farthest from the
+    root is returned (:func:`reach_with_extreme` sets the limb to it). With
+    ``down``, only voxels below the root along it count (a leg: its reach
+    otherwise takes in the torso and arms, and their ghost volumes).
+
+    Parameters
+    ----------
+    joints : array_like, shape (20, 3)
+        The fitted joints (:data:`service.skeleton.ALL_JOINTS`), world metres.
+    voxels : array_like, shape (M, 3)
+        Surface voxel centres, world metres (on a grid of edge ``voxel_size``).
+    voxel_size : float
+        Metres.
+    unexplained : array_like of bool, shape (M,)
+        From :func:`unexplained_voxels`.
+    limb : Limb
+    min_voxels : int
+        Smallest cluster that counts.
+    end_extent : float
+        Metres from the end joint to the limb's extreme point, the limb straight
+        (:func:`end_extent`).
+    down : array_like, shape (3,), optional
+        Unit vector (world) of the body's down direction.
+
+    Returns
+    -------
+    point : ndarray, shape (3,), or None
+        World metres; None when no cluster of ``min_voxels`` lies within reach.
+    size : int
+        Voxels of the cluster used (0 when none).
+    """
+    from scipy import ndimage
+
+    j = np.asarray(joints, dtype=np.float64)
+    v = np.asarray(voxels, dtype=np.float64)
+    root, middle, end = (j[sk.ALL_JOINTS.index(n)] for n in limb.joints[:3])
+    reach = (np.linalg.norm(middle - root) + np.linalg.norm(end - middle) + end_extent
+             + voxel_size)
+    mask = np.asarray(unexplained, dtype=bool)
+    near = np.flatnonzero(mask)
+    near = near[np.linalg.norm(v[near] - root, axis=1) <= reach]
+    if down is not None:
+        near = near[(v[near] - root) @ np.asarray(down, dtype=np.float64) > 0.0]
+    if len(near) < min_voxels:
+        return None, 0
+    # Differences of voxel centres are whole voxel edges, whatever the grid's origin.
+    cells = np.rint((v[near] - v[near].min(axis=0)) / voxel_size).astype(np.int64)
+    occupied = np.zeros(tuple(cells.max(axis=0) + 1), dtype=bool)
+    occupied[tuple(cells.T)] = True
+    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3), dtype=bool))
+    label_of = labels[tuple(cells.T)]
+    sizes = np.bincount(label_of, minlength=n + 1)
+    sizes[0] = 0
+    best = int(np.argmax(sizes))
+    if sizes[best] < min_voxels:
+        return None, 0
+    members = v[near[label_of == best]]
+    offsets = members - root
+    return members[int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))], int(sizes[best])
+
+
+def reach_with_extreme(model: BodyModel, params: Any, limb: Limb, point: Any,
+                       rounds: int = 3) -> F64:
+    """The limb set by :func:`two_link_ik` so that its extreme surface point lies on ``point``.
+
+    The extreme point (the distal part's surface vertex farthest from the
+    limb's root: finger tips, toes or heel) is not the end joint, so the end
+    joint's target is ``point`` minus the extreme vertex's offset from the end
+    joint, re-measured at each round's solution (the offset turns with the limb).
+
+    Parameters
+    ----------
+    model : BodyModel
+    params : ndarray, shape (24,)
+    limb : Limb
+    point : array_like, shape (3,)
+        World metres.
+    rounds : int
+        Fixed-point rounds (the first starts from the offset straight along
+        the root-to-point line).
+
+    Returns
+    -------
+    ndarray, shape (24,)
+    """
+    goal = np.asarray(point, dtype=np.float64)
+    root_i, end_i = sk.ALL_JOINTS.index(limb.joints[0]), sk.ALL_JOINTS.index(limb.joints[2])
+    ids = model.vertices_of_part(limb.parts[-1])
+    root = model.joint_array(params)[root_i]
+    line = goal - root
+    distance = float(np.linalg.norm(line))
+    extent = end_extent(model, limb)
+    p = two_link_ik(model, params, limb,
+                    root + line * max(distance - extent, 0.0) / max(distance, 1e-12))
+    for _ in range(rounds):
+        joints = model.joint_array(p)
+        points = model.skin(p, ids)
+        offsets = points - joints[root_i]
+        far = points[int(np.argmax(np.einsum("ij,ij->i", offsets, offsets)))]
+        p = two_link_ik(model, p, limb, goal - (far - joints[end_i]))
+    return p
+
+
+def _partner(name: str) -> str:
+    """The other arm or leg of a :data:`LIMBS` name."""
+    return ("r" if name[0] == "l" else "l") + name[1:]
+
+
+def end_extent(model: BodyModel, limb: Limb) -> float:
+    """Metres by which the straight limb's surface reaches beyond its end joint (wrist, ankle).
+
+    Measured at the rest pose (every limb straight) as the largest distance of
+    the distal part's surface from the limb's root, minus the end joint's.
+    """
+    rest = sk.rest_params()
+    joints = model.joint_array(rest)
+    root = joints[sk.ALL_JOINTS.index(limb.joints[0])]
+    end = joints[sk.ALL_JOINTS.index(limb.joints[2])]
+    ids = model.vertices_of_part(limb.parts[-1])
+    points = model.skin(rest, ids)
+    return float(np.max(np.linalg.norm(points - root, axis=1)) - np.linalg.norm(end - root))
 
 
 #: The legs' parameters (hips and knees) as a (24,) mask.
@@ -404,9 +684,17 @@ class Tracker:
                                     s.rules.min_junction_distance)
         self._retry_sampler = DeterministicSampler(model, retry_rules)
         self._retry_rng = np.random.default_rng(54321)
+        # Each limb's fixed check sample is drawn once, here, in a fixed order (the
+        # draws share one generator, so a later first use would change them).
+        for limb in LIMBS:
+            self._retry_sampler.draw(self._retry_rng, limb.parts)
         # Running level (metres) of each limb's check cost over the good frames.
         self.limb_level: dict[str, float] = {}
         self.retries = 0
+        self.proposals_tried = 0
+        self.proposals_accepted = 0
+        self._surface_ids = np.flatnonzero(model.surface_mask)
+        self._end_extent = {limb.name: end_extent(model, limb) for limb in LIMBS}
         p0 = constrain(initial_params, s.limits)
         self.current: F64 = p0
         self.previous: F64 | None = None
@@ -495,6 +783,9 @@ class Tracker:
         if s.limb_retry:
             params, extra = self.retry_limbs(objective, params)
             iterations += extra
+        if s.hull_proposals:
+            params, extra = self.propose_limbs(objective, voxels, voxel_size, params)
+            iterations += extra
         check = objective.evaluate(params, self._check_sampler.draw(self._check_rng, ALL_PARTS))
         if check.cost > s.lost_cost or check.coverage < s.lost_coverage:
             self.lost_run += 1
@@ -553,6 +844,106 @@ class Tracker:
                 params, cost = best, best_cost
             # The level follows the limb slowly, so a failure does not become the norm.
             self.limb_level[limb.name] = cost if level is None else 0.8 * level + 0.2 * cost
+        return params, iterations
+
+    def unexplained(self, voxels: Any, voxel_size: float, params: Any) -> NDArray[np.bool_]:
+        """Voxels (M,) farther than ``proposal_radius`` from the fitted surface at ``params``.
+
+        Every other surface vertex (~2 cm apart) stands for the surface.
+        """
+        points = self.fit_model(voxel_size).skin(params, self._surface_ids[::2])
+        return unexplained_voxels(points, voxels, self.settings.proposal_radius)
+
+    def _proposal_region(self, voxels: Any, voxel_size: float, params: F64) -> NDArray[np.bool_]:
+        """Voxels (M,) within reach of a proposed limb's root (legs: below the hip too)."""
+        v = np.asarray(voxels, dtype=np.float64)
+        joints = self.model.joint_array(params)
+        down = -sk.rotation_matrix(params[sk.TORSO_R])[:, 2]
+        region = np.zeros(len(v), dtype=bool)
+        for limb in LIMBS:
+            if limb.name not in self.settings.proposal_limbs:
+                continue
+            root, middle, end = (joints[sk.ALL_JOINTS.index(n)] for n in limb.joints[:3])
+            reach = (np.linalg.norm(middle - root) + np.linalg.norm(end - middle)
+                     + self._end_extent[limb.name] + voxel_size)
+            offsets = v - root
+            inside = np.einsum("ij,ij->i", offsets, offsets) <= reach * reach
+            if limb.name.endswith("leg"):
+                inside &= offsets @ down > 0.0
+            region |= inside
+        return region
+
+    def propose_limbs(self, objective: Objective, voxels: Any, voxel_size: float,
+                      params: F64) -> tuple[F64, int]:
+        """Hull-driven limb proposals (``TrackerSettings.hull_proposals``).
+
+        Parameters
+        ----------
+        objective : Objective
+            The frame's objective.
+        voxels : ndarray, shape (M, 3)
+            The frame's surface voxel centres, world metres.
+        voxel_size : float
+            Metres.
+        params : ndarray, shape (24,)
+            The pose after the stages.
+
+        Returns
+        -------
+        params : ndarray, shape (24,)
+            The pose with every limb whose proposal was accepted replaced (its
+            check cost and the count of unexplained voxels both lower).
+        iterations : int
+            Iterations spent on the refits.
+        """
+        s = self.settings
+        wanted = {*s.proposal_limbs, *(_partner(n) for n in s.proposal_limbs)}
+        costs = {limb.name: self.limb_cost(objective, params, limb)
+                 for limb in LIMBS if limb.name in wanted}
+        triggered = {name for name in s.proposal_limbs
+                     if costs[name] > max(s.proposal_min_cost,
+                                          s.proposal_ratio * costs[_partner(name)])}
+        if not triggered and s.proposal_cluster is None:
+            return params, 0
+        # Only the voxels a proposed limb could reach are queried (the count compared
+        # below is over the same voxels): a quarter of the hull's, a quarter of the time.
+        voxels = np.asarray(voxels)[self._proposal_region(voxels, voxel_size, params)]
+        unexplained = self.unexplained(voxels, voxel_size, params)
+        count = int(np.count_nonzero(unexplained))
+        iterations = 0
+        if count < s.proposal_min_voxels:
+            return params, 0
+        for limb in LIMBS:
+            if limb.name not in s.proposal_limbs:
+                continue
+            joints = self.model.joint_array(params)
+            down = (-sk.rotation_matrix(params[sk.TORSO_R])[:, 2]
+                    if limb.name.endswith("leg") else None)
+            point, size = hull_target(joints, voxels, voxel_size, unexplained, limb,
+                                      s.proposal_min_voxels, self._end_extent[limb.name], down)
+            if point is None:
+                continue
+            if limb.name not in triggered and (s.proposal_cluster is None
+                                               or size < s.proposal_cluster):
+                continue
+            start = constrain(reach_with_extreme(self.model, params, limb, point), s.limits)
+            end = sk.ALL_JOINTS.index(limb.joints[2])
+            shift = float(np.linalg.norm(self.model.joint_array(start)[end] - joints[end]))
+            # A proposal that agrees with the fit is no alternative; skip its refit.
+            if shift < s.proposal_min_shift:
+                continue
+            self.proposals_tried += 1
+            res = self.optimizer.minimise(objective, start, limb.free, limb.parts,
+                                          self.sampler, self.rng, s.retry_iterations)
+            iterations += res.iterations
+            if self.limb_cost(objective, res.params, limb) >= self.limb_cost(objective, params,
+                                                                             limb):
+                continue
+            after = self.unexplained(voxels, voxel_size, res.params)
+            after_count = int(np.count_nonzero(after))
+            if after_count < count:
+                self.proposals_accepted += 1
+                params, unexplained, count = res.params, after, after_count
         return params, iterations
 
     def _update_colour(self, limbs: OptimiseResult, torso: OptimiseResult,
@@ -648,5 +1039,7 @@ def joint_array(model: BodyModel, params: Any) -> F64:
     return allj[[sk.ALL_JOINTS.index(n) for n in sk.DESIGN_JOINTS]]
 
 
-__all__ = ["OPTIMIZERS", "FrameResult", "Tracker", "TrackerSettings", "TrajectorySmoother",
-           "joint_array", "make_optimizer", "smooth_trajectory"]
+__all__ = ["LIMBS", "OPTIMIZERS", "FrameResult", "Limb", "Tracker", "TrackerSettings",
+           "TrajectorySmoother", "end_extent", "hull_target", "joint_array", "limb_alternatives",
+           "make_optimizer", "reach_with_extreme", "smooth_trajectory", "two_link_ik",
+           "unexplained_voxels"]
