@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from hulls import LIMB_INDEX, VOXEL, perfect_hull
 
 from service import skeleton as sk
 from workers.synth.motions import procedural_motion
@@ -37,24 +38,10 @@ from workers.tracker.tracker import (
     unexplained_voxels,
 )
 
-VOXEL = 0.02
-LIMB_INDEX = [sk.ALL_JOINTS.index(j) for j in sk.LIMB_JOINTS]
-
 
 @pytest.fixture(scope="module")
 def model() -> BodyModel:
     return BodyModel()
-
-
-def voxelise(points: np.ndarray, size: float = VOXEL) -> np.ndarray:
-    """Centres (float32) of the voxels of edge ``size`` that contain any of ``points``."""
-    q = np.unique(np.floor(points / size).astype(np.int64), axis=0)
-    return ((q + 0.5) * size).astype(np.float32)
-
-
-def perfect_hull(model: BodyModel, params: np.ndarray) -> np.ndarray:
-    """Surface voxels made of the model's own surface vertices at ``params``."""
-    return voxelise(model.skin(params, np.flatnonzero(model.surface_mask)))
 
 
 # -- objective ---------------------------------------------------------------------------------
