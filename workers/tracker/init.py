@@ -62,9 +62,9 @@ measurements.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -445,6 +445,41 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     return cost, A, g
 
 
+
+_State = TypeVar("_State")
+
+
+def _damped_gauss_newton(state: _State,
+                         evaluate: Callable[[_State, bool],
+                                            tuple[float, F64 | None, F64 | None]],
+                         stepped: Callable[[_State, F64], _State], iterations: int,
+                         mu: float = 1e-3) -> tuple[_State, float, float]:
+    """Levenberg-Marquardt on ``evaluate`` (cost, normal matrix, gradient) from ``state``.
+
+    ``stepped(state, step)`` applies a solved step (and projects it onto the feasible set);
+    a step is kept when it lowers the cost, the damping ``mu`` (Marquardt's, scaled by the
+    diagonal) then shrinks by 3, else grows by 4 until 1e3 ends the search. Returns the final
+    state, its cost and the starting cost.
+    """
+    cost, A, g = evaluate(state, True)
+    start_cost = cost
+    for _ in range(iterations):
+        assert A is not None and g is not None
+        step = np.asarray(np.linalg.solve(A + mu * np.diag(np.diag(A) + 1e-9), -g),
+                          dtype=np.float64)
+        candidate = stepped(state, step)
+        new_cost, _, _ = evaluate(candidate, False)
+        if new_cost < cost:
+            state = candidate
+            cost, A, g = evaluate(state, True)
+            mu = max(mu / 3.0, 1e-6)
+        else:
+            mu *= 4.0
+            if mu > 1e3:
+                break
+    return state, cost, start_cost
+
+
 def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: float,
               iterations: int = 25, outside_offset: float | None = None,
               linear: _LinearShape | None = None, prior_scale: float = 0.003,
@@ -531,23 +566,13 @@ def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: flo
     theta = np.ones(n_theta)
     for k, name in enumerate(lin.names):
         theta[k] = (factors or {}).get(name, 1.0)
-    mu = 1e-3
-    cost, A, g = evaluate(p, theta, True)
-    for _ in range(iterations):
-        assert A is not None and g is not None
-        H = A + mu * np.diag(np.diag(A) + 1e-9)
-        step = np.linalg.solve(H, -g)
-        p_new = constrain(p + step[:sk.N_PARAMS])
-        theta_new = np.clip(theta + step[sk.N_PARAMS:], 0.6, 1.6)
-        new_cost, _, _ = evaluate(p_new, theta_new, False)
-        if new_cost < cost:
-            p, theta = p_new, theta_new
-            cost, A, g = evaluate(p, theta, True)
-            mu = max(mu / 3.0, 1e-6)
-        else:
-            mu *= 4.0
-            if mu > 1e3:
-                break
+
+    def stepped(state: tuple[F64, F64], step: F64) -> tuple[F64, F64]:
+        return (constrain(state[0] + step[:sk.N_PARAMS]),
+                np.clip(state[1] + step[sk.N_PARAMS:], 0.6, 1.6))
+
+    (p, theta), cost, _ = _damped_gauss_newton(
+        (p, theta), lambda st, jac: evaluate(st[0], st[1], jac), stepped, iterations)
     fitted_dims, fitted_shape = lin.shape_of(theta)
     factors = dict(zip(lin.names, theta.tolist(), strict=True))
     return ShapeFit(fitted_dims, fitted_shape, p, cost, factors)
@@ -728,23 +753,14 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
         return cost, H, G
 
     theta = np.ones(n_theta)
-    mu = 1e-3
-    cost, H, G = evaluate(ps, theta, True)
-    start_cost = cost
-    for _ in range(iterations):
-        assert H is not None and G is not None
-        step = np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-9), -G)
-        ps_new = [constrain(p + step[k * n_pose:(k + 1) * n_pose]) for k, p in enumerate(ps)]
-        theta_new = np.clip(theta + step[n_frames * n_pose:], 0.6, 1.6)
-        new_cost, _, _ = evaluate(ps_new, theta_new, False)
-        if new_cost < cost:
-            ps, theta = ps_new, theta_new
-            cost, H, G = evaluate(ps, theta, True)
-            mu = max(mu / 3.0, 1e-6)
-        else:
-            mu *= 4.0
-            if mu > 1e3:
-                break
+
+    def stepped(state: tuple[list[F64], F64], step: F64) -> tuple[list[F64], F64]:
+        return ([constrain(p + step[k * n_pose:(k + 1) * n_pose])
+                 for k, p in enumerate(state[0])],
+                np.clip(state[1] + step[n_frames * n_pose:], 0.6, 1.6))
+
+    (ps, theta), cost, start_cost = _damped_gauss_newton(
+        (ps, theta), lambda st, jac: evaluate(st[0], st[1], jac), stepped, iterations)
     fitted_dims, fitted_shape = lin.shape_of(theta)
     factors = dict(zip(lin.names, theta.tolist(), strict=True))
     return FramesFit(fitted_dims, fitted_shape, ps, cost, start_cost, cost - priors(theta),
