@@ -1,5 +1,6 @@
-"""Hull proposals: the unexplained-voxel query and the clustering kernels against slow
-references, the voxel-size-scaled cluster trigger on perfect hulls with a known truth."""
+"""Hull proposals: the unexplained-voxel query, the clustering and the segment-distance
+kernels against slow references; the voxel-size-scaled cluster trigger and the contact
+trigger on perfect hulls with a known truth."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ from workers.tracker.tracker import (
     Tracker,
     TrackerSettings,
     limb_voxel_count,
+    limbs_in_contact,
+    segment_distance,
     unexplained_voxels,
     voxel_clusters,
 )
@@ -270,3 +273,133 @@ def test_unexplained_radius_grows_with_coarse_voxels(model: BodyModel) -> None:
                                       brute_force_unexplained(points, queries, radius))
     with pytest.raises(ValueError, match="proposal_radius_voxels"):
         TrackerSettings(proposal_radius_voxels=-1.0)
+
+
+# -- contact trigger ---------------------------------------------------------------------------
+
+def dense_segment_distance(a: np.ndarray, b: np.ndarray, steps: int = 801) -> float:
+    """Slow reference: the smallest distance over a dense grid of points on both segments."""
+    u = np.linspace(0.0, 1.0, steps)[:, None]
+    p = a[0] + u * (a[1] - a[0])
+    q = b[0] + u * (b[1] - b[0])
+    return float(np.sqrt(((p[:, None, :] - q[None, :, :]) ** 2).sum(axis=2)).min())
+
+
+def test_segment_distance_matches_a_dense_search() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(60):
+        a, b = rng.uniform(-0.5, 0.5, (2, 2, 3))
+        got = segment_distance(a[None], b[None])
+        ref = dense_segment_distance(a, b)
+        # The grid's minimum is never below the true one and within a grid step of it.
+        assert got <= ref + 1e-12
+        assert ref - got < 2.5e-3
+    # Exact cases: parallel overlapping, crossing, point to segment, point to point.
+    x = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    assert segment_distance(x[None], (x + np.array([0.5, 0.2, 0.0]))[None]) == pytest.approx(0.2)
+    cross = np.array([[0.5, -1.0, 0.3], [0.5, 1.0, 0.3]])
+    assert segment_distance(x[None], cross[None]) == pytest.approx(0.3)
+    point = np.array([[2.0, 1.0, 0.0], [2.0, 1.0, 0.0]])
+    assert segment_distance(x[None], point[None]) == pytest.approx(np.sqrt(2.0))
+    assert segment_distance(point[None], point[None]) == 0.0
+    # Sets: the smallest over every pair.
+    far = x + np.array([0.0, 5.0, 0.0])
+    high = far + np.array([0.0, 0.0, 9.0])
+    assert segment_distance(np.stack([far, x]), np.stack([high, cross])) == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="segments_a"):
+        segment_distance(x, x[None])
+    with pytest.raises(ValueError, match="segments_b"):
+        segment_distance(x[None], np.full((1, 2, 3), np.nan))
+
+
+def _legs_together(model: BodyModel) -> tuple[np.ndarray, np.ndarray]:
+    """Arms spread, legs hanging straight (ankles 18 cm apart), and its offset perfect hull."""
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    rest = sk.rest_params()
+    truth[sk.L_HIP] = rest[sk.L_HIP]
+    truth[sk.R_HIP] = rest[sk.R_HIP]
+    voxels = voxelise(offset_model(model, 0.5 * VOXEL).skin(
+        truth, np.flatnonzero(model.surface_mask)), VOXEL)
+    return truth, voxels
+
+
+def test_limbs_in_contact_legs_and_arms(model: BodyModel) -> None:
+    truth, _ = _legs_together(model)
+    box = Tracker(model, truth, TrackerSettings(), rng=np.random.default_rng(0)).torso_box
+    assert limbs_in_contact(model.joint_array(truth), truth, box, 0.06, 0.03) == ()
+    # The right leg swung across onto the left one: both legs are reported.
+    crossed = truth.copy()
+    crossed[sk.PARAM_NAMES.index("r_hip_y")] += 0.3
+    assert limbs_in_contact(model.joint_array(crossed), crossed, box, 0.06, 0.03) == (
+        "l_leg", "r_leg")
+    # An arm hanging beside the torso touches its box; the other, spread, does not. The test
+    # is in the body frame: the same pose turned and moved reports the same.
+    hanging = truth.copy()
+    hanging[sk.R_SHOULDER] = sk.rest_params()[sk.R_SHOULDER]
+    assert limbs_in_contact(model.joint_array(hanging), hanging, box, 0.06, 0.03) == ("r_arm",)
+    moved = hanging.copy()
+    moved[sk.TORSO_T] += np.array([1.0, -2.0, 0.1])
+    moved[sk.TORSO_R] = [0.0, 0.0, 2.0]
+    assert limbs_in_contact(model.joint_array(moved), moved, box, 0.06, 0.03) == ("r_arm",)
+    # A margin of zero: the hanging arm's joints lie just outside the box.
+    assert limbs_in_contact(model.joint_array(hanging), hanging, box, 0.06, 0.0) == ()
+    with pytest.raises(ValueError, match="joints"):
+        limbs_in_contact(model.joint_array(truth)[:5], truth, box, 0.06, 0.03)
+
+
+@pytest.mark.parametrize("swing", [0.2, 0.3])
+def test_contact_proposal_moves_a_leg_off_the_other_leg(model: BodyModel, swing: float) -> None:
+    truth, voxels = _legs_together(model)
+    wrong = truth.copy()
+    wrong[sk.PARAM_NAMES.index("r_hip_y")] += swing       # right leg on (or across) the left
+    ankles = [sk.ALL_JOINTS.index(n) for n in ("l_ankle", "r_ankle")]
+    # The ratio trigger disabled: without contact nothing fires and the leg stays wrong.
+    base = TrackerSettings(proposal_ratio=1e6, proposal_contact=False)
+    off = Tracker(model, wrong, base, rng=np.random.default_rng(0))
+    same, spent = off.propose_limbs(off.objective(voxels, VOXEL), voxels, VOXEL, wrong)
+    assert spent == 0
+    np.testing.assert_array_equal(same, wrong)
+    on = Tracker(model, wrong, replace(base, proposal_contact=True), rng=np.random.default_rng(0))
+    fixed, spent = on.propose_limbs(on.objective(voxels, VOXEL), voxels, VOXEL, wrong)
+    assert spent > 0 and on.proposals_accepted == 1
+    error = np.linalg.norm(model.joint_array(fixed)[ankles] - model.joint_array(truth)[ankles],
+                           axis=1)
+    before = np.linalg.norm(model.joint_array(wrong)[ankles] - model.joint_array(truth)[ankles],
+                            axis=1)
+    assert before[1] > 0.15
+    # The right leg is back on its own voxels, the left one was not moved onto them.
+    assert error[1] < 0.02 and error[0] < 1e-9
+
+
+def test_contact_proposal_lifts_an_arm_off_the_body_and_cools_down(model: BodyModel) -> None:
+    truth, voxels = _legs_together(model)
+    wrong = truth.copy()
+    wrong[sk.R_SHOULDER] = sk.rest_params()[sk.R_SHOULDER]   # hanging; the true arm is spread
+    wrist = sk.ALL_JOINTS.index("r_wrist")
+    settings = TrackerSettings(proposal_contact=True, contact_cooldown=2)
+    tracker = Tracker(model, wrong, settings, rng=np.random.default_rng(0))
+    fixed, spent = tracker.propose_limbs(tracker.objective(voxels, VOXEL), voxels, VOXEL, wrong)
+    assert spent > 0 and tracker.proposals_accepted == 1
+    assert np.linalg.norm(model.joint_array(fixed)[wrist] - model.joint_array(truth)[wrist]) < 0.02
+    # contact_arm_margin = 0: the hanging arm is no contact, and it is left hanging.
+    strict = Tracker(model, wrong, replace(settings, contact_arm_margin=0.0),
+                     rng=np.random.default_rng(0))
+    _, spent = strict.propose_limbs(strict.objective(voxels, VOXEL), voxels, VOXEL, wrong)
+    assert spent == 0
+    # A gain no refit can reach rejects the proposal; the arm then waits contact_cooldown
+    # frames (calls) before the next contact refit.
+    greedy = Tracker(model, wrong, replace(settings, contact_gain=50.0),
+                     rng=np.random.default_rng(0))
+    objective = greedy.objective(voxels, VOXEL)
+    spent_by_call = [greedy.propose_limbs(objective, voxels, VOXEL, wrong)[1] for _ in range(4)]
+    assert greedy.proposals_accepted == 0
+    assert [s > 0 for s in spent_by_call] == [True, False, False, True]
+
+
+def test_settings_reject_bad_contact_values() -> None:
+    for bad in ({"contact_cost_slack": 0.9}, {"contact_cluster_fraction": 0.0},
+                {"contact_leg_distance": -0.01}, {"contact_cooldown": -1}):
+        with pytest.raises(ValueError, match="contact"):
+            TrackerSettings(**bad)
+    with pytest.raises(ValueError, match="unknown limbs"):
+        TrackerSettings(contact_limbs=("tail",))

@@ -59,8 +59,12 @@ class RunResult:
 
 
 def run_take(take_path: Path, colour: bool = True, seed: int = 0, refine_shape: bool = True,
-             colour_settings: dict[str, Any] | None = None, **tracker: Any) -> RunResult:
-    """Run the one-process pipeline on a take with tracker overrides; score against its truth."""
+             colour_settings: dict[str, Any] | None = None,
+             pipeline_settings: dict[str, Any] | None = None, **tracker: Any) -> RunResult:
+    """Run the one-process pipeline on a take with tracker overrides; score against its truth.
+
+    ``pipeline_settings``: further :class:`~workers.tracker.pipeline.PipelineSettings` fields.
+    """
     import json
 
     from service import skeleton as sk
@@ -72,7 +76,8 @@ def run_take(take_path: Path, colour: bool = True, seed: int = 0, refine_shape: 
     take = Take.open(take_path)
     settings = PipelineSettings(colour=colour, seed=seed, refine_shape=refine_shape,
                                 tracker=TrackerSettings(**tracker),
-                                colour_settings=ColourSettings(**(colour_settings or {})))
+                                colour_settings=ColourSettings(**(colour_settings or {})),
+                                **(pipeline_settings or {}))
     pipeline = TakePipeline(take, settings)
     truth = {}
     with open(take_path / "truth.jsonl") as f:

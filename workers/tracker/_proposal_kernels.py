@@ -155,3 +155,64 @@ def label_cells(cells: np.ndarray, labels: np.ndarray) -> int:
     for i in range(k):
         labels[i] = labels[first[i]]
     return count
+
+
+@njit(cache=True)
+def _clamp01(x: float) -> float:
+    return 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+
+
+@njit(cache=True)
+def segment_pair_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray,
+                          q1: np.ndarray) -> float:
+    """Closest distance between the segments ``p0``-``p1`` and ``q0``-``q1`` (3,) each.
+
+    Minimises ``|p0 + s d1 - q0 - t d2|`` over ``s, t`` in [0, 1]: ``s`` from the
+    unconstrained solution clamped, ``t`` from ``s``, and when ``t`` leaves
+    [0, 1] it is clamped and ``s`` solved again for it (the distance is convex
+    in (s, t), so the clamped coordinate's optimum lies on that edge).
+    """
+    eps = 1e-18
+    d1x, d1y, d1z = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+    d2x, d2y, d2z = q1[0] - q0[0], q1[1] - q0[1], q1[2] - q0[2]
+    rx, ry, rz = p0[0] - q0[0], p0[1] - q0[1], p0[2] - q0[2]
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    f = d2x * rx + d2y * ry + d2z * rz
+    s = 0.0
+    t = 0.0
+    if a <= eps and e <= eps:
+        pass
+    elif a <= eps:
+        t = _clamp01(f / e)
+    else:
+        c = d1x * rx + d1y * ry + d1z * rz
+        if e <= eps:
+            s = _clamp01(-c / a)
+        else:
+            b = d1x * d2x + d1y * d2y + d1z * d2z
+            denom = a * e - b * b
+            s = _clamp01((b * f - c * e) / denom) if denom > eps * a * e else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                t = 0.0
+                s = _clamp01(-c / a)
+            elif t > 1.0:
+                t = 1.0
+                s = _clamp01((b - c) / a)
+    dx = rx + d1x * s - d2x * t
+    dy = ry + d1y * s - d2y * t
+    dz = rz + d1z * s - d2z * t
+    return float(np.sqrt(dx * dx + dy * dy + dz * dz))
+
+
+@njit(cache=True)
+def min_segment_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest distance between any segment of ``a`` (K, 2, 3) and any of ``b`` (L, 2, 3)."""
+    best = np.inf
+    for i in range(a.shape[0]):
+        for j in range(b.shape[0]):
+            d = segment_pair_distance(a[i, 0], a[i, 1], b[j, 0], b[j, 1])
+            if d < best:
+                best = d
+    return best

@@ -42,7 +42,14 @@ One frame (paper Fig. 9 and section 4.4)
    and the unexplained count drop (:meth:`Tracker.propose_limbs`; it recovers
    a knee that stayed bent while the true leg straightened, a local minimum
    no nearby start leaves). The query and the clustering are numba kernels
-   (:func:`unexplained_voxels`, :func:`voxel_clusters`).
+   (:func:`unexplained_voxels`, :func:`voxel_clusters`). A third trigger
+   (``proposal_contact``, on) catches a limb lying on another body part
+   (:func:`limbs_in_contact`: the legs' bones closer than 6 cm, an arm's joints
+   at the torso's box), which the one-way objective scores as well as the
+   limb on its own voxels: the largest unexplained cluster on the limb's side
+   gives the start, and the refit is kept when the limb's cost stays within
+   1.6 times the fit's and the unexplained voxels drop by a fifth of the
+   limb's own.
 
 Every stage fits the model's surface offset outwards by ``surface_offset``
 voxels (half a voxel: what a surface voxel centre stands for,
@@ -236,6 +243,29 @@ class TrackerSettings:
         check cost at the inverse-kinematics start is at most this times the
         fit's (the starts whose refit was accepted scored 0.8-1.4 times the fit;
         most ghost-volume proposals 2-4 times): the refit is the dearest step.
+    proposal_contact : bool
+        Third trigger (default on; :func:`limbs_in_contact`): a limb whose fit lies on
+        another body part (the legs' axes closer than ``contact_leg_distance``;
+        an arm's elbow, wrist or hand within ``contact_arm_margin`` of the
+        torso's box) gets a proposal from the largest unexplained cluster on its
+        own side of the body (legs below the hip, arms outside the torso's box),
+        if that cluster holds ``contact_cluster_fraction`` of the limb's own
+        voxels. The refit is kept when its check cost is at most
+        ``contact_cost_slack`` (1.6) times the fit's (a limb on another part's
+        voxels fits them as well as its own or better: the true leg's refit
+        scored 1.3-1.5 times the fit on CMU 01_01) and the unexplained count
+        drops by ``contact_gain`` (0.2) of the limb's own voxels. Not after a
+        lost frame.
+    contact_limbs : tuple of str
+        The limbs (:data:`LIMBS` names) that get contact proposals.
+    contact_leg_distance, contact_arm_margin : float
+        Metres.
+    contact_cluster_fraction, contact_cost_slack, contact_gain : float
+        See ``proposal_contact``.
+    contact_cooldown : int
+        Frames a limb gets no contact proposal after one was refitted and
+        rejected (with 4 cameras the cluster is often ghost volume, and the
+        same refit would be rejected again on the next frames).
     arm_twists : tuple of float
         Twist starts (radians about the upper arm) for an arm whose elbow bends
         (:meth:`Tracker.twist_arms`; default empty: off). A nearly straight arm
@@ -287,6 +317,14 @@ class TrackerSettings:
     proposal_min_shift: float = 0.06
     proposal_cluster_fraction: float | None = None
     proposal_start_ratio: float = 1.5
+    proposal_contact: bool = True
+    contact_limbs: tuple[str, ...] = ("l_arm", "r_arm", "l_leg", "r_leg")
+    contact_leg_distance: float = 0.06
+    contact_arm_margin: float = 0.03
+    contact_cluster_fraction: float = 0.3
+    contact_cost_slack: float = 1.6
+    contact_gain: float = 0.2
+    contact_cooldown: int = 3
     arm_twists: tuple[float, ...] = ()
     arm_twist_flexion: float = 0.3
     arm_twist_every: int = 1
@@ -338,15 +376,22 @@ class TrackerSettings:
                 0.0 < self.proposal_cluster_fraction <= 10.0):
             raise ValueError(f"proposal_cluster_fraction must lie in (0, 10] (a fraction of "
                              f"the limb's own voxels), got {self.proposal_cluster_fraction}")
+        if not (self.contact_leg_distance >= 0.0 and self.contact_arm_margin >= 0.0
+                and self.contact_cluster_fraction > 0.0 and self.contact_cost_slack >= 1.0
+                and self.contact_gain >= 0.0 and self.contact_cooldown >= 0):
+            raise ValueError("contact_leg_distance, contact_arm_margin, contact_gain and "
+                             "contact_cooldown must be non-negative, contact_cluster_fraction "
+                             "positive and contact_cost_slack at least 1")
         if not self.proposal_start_ratio > 0.0:
             raise ValueError(f"proposal_start_ratio must be positive, "
                              f"got {self.proposal_start_ratio}")
         object.__setattr__(self, "arm_twists", tuple(float(t) for t in self.arm_twists))
         if not all(math.isfinite(t) for t in self.arm_twists) or self.arm_twist_every < 1:
             raise ValueError("arm_twists must be finite radians and arm_twist_every >= 1")
-        unknown = set(self.proposal_limbs) - {"l_arm", "r_arm", "l_leg", "r_leg"}
+        unknown = {*self.proposal_limbs, *self.contact_limbs} - {"l_arm", "r_arm", "l_leg",
+                                                                 "r_leg"}
         if unknown:
-            raise ValueError(f"proposal_limbs: unknown limbs {sorted(unknown)}")
+            raise ValueError(f"proposal_limbs, contact_limbs: unknown limbs {sorted(unknown)}")
 
 
 @dataclass(frozen=True)
@@ -642,6 +687,85 @@ def limb_reach(joints: F64, limb: Limb, end_extent: float, voxel_size: float
     return root, reach
 
 
+def segment_distance(segments_a: Any, segments_b: Any) -> float:
+    """Smallest distance (metres) between any segment of one set and any of the other.
+
+    Parameters
+    ----------
+    segments_a, segments_b : array_like, shape (K, 2, 3) and (L, 2, 3)
+        Segments by their two end points, world metres; K, L >= 1.
+
+    Returns
+    -------
+    float
+        ``min |p - q|`` over the points ``p`` of the first set's segments and
+        ``q`` of the second's (a segment whose ends coincide is a point).
+    """
+    a = np.ascontiguousarray(segments_a, dtype=np.float64)
+    b = np.ascontiguousarray(segments_b, dtype=np.float64)
+    for name, x in (("segments_a", a), ("segments_b", b)):
+        if x.ndim != 3 or x.shape[1:] != (2, 3) or len(x) == 0:
+            raise ValueError(f"{name} must have shape (K, 2, 3) with K >= 1, got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} must be finite")
+    return float(_proposal_kernels.min_segment_distance(a, b))
+
+
+def limbs_in_contact(joints: Any, params: Any, torso_box: tuple[Any, Any],
+                     leg_distance: float, arm_margin: float) -> tuple[str, ...]:
+    """Limbs (:data:`LIMBS` names) whose fit lies on another body part.
+
+    A one-way objective (model to hull) is as content with a limb on another
+    part's voxels as on its own; the true limb's voxels are then left
+    unexplained. Legs: the two legs' bone axes (hip-knee, knee-ankle) come
+    closer than ``leg_distance`` (the true axes kept 7.2 cm apart or more in
+    every take measured, the thighs' and calves' surfaces touching at 10-18 cm).
+    Arms: the elbow, wrist or hand tip lies within ``arm_margin`` of the torso's
+    box (body frame from the pelvis, the box of the model's torso at rest).
+
+    Parameters
+    ----------
+    joints : array_like, shape (20, 3)
+        Posed joints (:data:`service.skeleton.ALL_JOINTS`), world metres.
+    params : array_like, shape (24,)
+        The pose (its torso rotation gives the body frame).
+    torso_box : (ndarray, ndarray), each shape (3,)
+        Lower and upper corner of the torso's box, body frame (x right, y
+        forward, z up; metres from the pelvis).
+    leg_distance, arm_margin : float
+        Metres.
+
+    Returns
+    -------
+    tuple of str
+        In :data:`LIMBS` order.
+    """
+    j = np.asarray(joints, dtype=np.float64)
+    p = np.asarray(params, dtype=np.float64)
+    if j.shape != (len(sk.ALL_JOINTS), 3) or p.shape != (sk.N_PARAMS,):
+        raise ValueError(f"joints must be ({len(sk.ALL_JOINTS)}, 3) and params "
+                         f"({sk.N_PARAMS},), got {j.shape} and {p.shape}")
+
+    def at(name: str) -> F64:
+        return j[sk.ALL_JOINTS.index(name)]
+
+    legs = [j[[[sk.ALL_JOINTS.index(f"{side}_{a}"), sk.ALL_JOINTS.index(f"{side}_{b}")]
+               for a, b in (("hip", "knee"), ("knee", "ankle"))]] for side in "lr"]
+    legs_close = segment_distance(legs[0], legs[1]) < leg_distance
+    rotation = sk.rotation_matrix(p[sk.TORSO_R])
+    lo, hi = (np.asarray(c, dtype=np.float64) for c in torso_box)
+    out = []
+    for limb in LIMBS:
+        if limb.name.endswith("leg"):
+            if legs_close:
+                out.append(limb.name)
+            continue
+        local = (j[[sk.ALL_JOINTS.index(n) for n in limb.joints[1:]]] - at("pelvis")) @ rotation
+        if np.any(np.all((local >= lo - arm_margin) & (local <= hi + arm_margin), axis=1)):
+            out.append(limb.name)
+    return tuple(out)
+
+
 def hull_target(joints: Any, voxels: Any, voxel_size: float, unexplained: Any, limb: Limb,
                 min_voxels: int, end_extent: float,
                 down: Any = None) -> tuple[F64 | None, int]:
@@ -889,6 +1013,11 @@ class Tracker:
         self._surface_ids = np.flatnonzero(model.surface_mask)
         self._end_extent = {limb.name: end_extent(model, limb) for limb in LIMBS}
         self._limb_voxels: dict[tuple[str, float], int] = {}
+        # Frames left before a limb may get a contact proposal again.
+        self._contact_wait: dict[str, int] = {}
+        #: The limbs any proposal may move (the ratio and cluster triggers' and contact's).
+        self._proposed_limbs = frozenset(s.proposal_limbs) | (
+            frozenset(s.contact_limbs) if s.proposal_contact else frozenset())
         rest = sk.rest_params()
         rest_pelvis = model.joint_array(rest)[sk.ALL_JOINTS.index("pelvis")]
         torso_local = model.skin(rest, model.vertices_of_part("torso")) - rest_pelvis
@@ -1068,14 +1197,15 @@ class Tracker:
         points = self.fit_model(voxel_size).skin(params, self._surface_ids[::2])
         return unexplained_voxels(points, voxels, radius)
 
-    def _proposal_region(self, voxels: Any, voxel_size: float, params: F64) -> NDArray[np.bool_]:
-        """Voxels (M,) within reach of a proposed limb's root (legs: below the hip too)."""
+    def _proposal_region(self, voxels: Any, voxel_size: float, params: F64,
+                         limbs: frozenset[str] | set[str]) -> NDArray[np.bool_]:
+        """Voxels (M,) within reach of the root of a limb of ``limbs`` (legs: below the hip too)."""
         v = np.asarray(voxels, dtype=np.float64)
         joints = self.model.joint_array(params)
         down = -sk.rotation_matrix(params[sk.TORSO_R])[:, 2]
         region = np.zeros(len(v), dtype=bool)
         for limb in LIMBS:
-            if limb.name not in self.settings.proposal_limbs:
+            if limb.name not in limbs:
                 continue
             root, reach = limb_reach(joints, limb, self._end_extent[limb.name], voxel_size)
             offsets = v - root
@@ -1086,6 +1216,25 @@ class Tracker:
                 inside &= self._arm_candidates(v, voxel_size, params)
             region |= inside
         return region
+
+    @property
+    def torso_box(self) -> tuple[F64, F64]:
+        """Lower and upper corner (3,) of the model's torso at rest, body frame from the pelvis."""
+        return self._torso_box
+
+    def _contacts(self, params: F64) -> set[str]:
+        """The ``contact_limbs`` whose fit lies on another part (:func:`limbs_in_contact`)."""
+        s = self.settings
+        return set(limbs_in_contact(self.model.joint_array(params), params, self._torso_box,
+                                    s.contact_leg_distance, s.contact_arm_margin)
+                   ) & set(s.contact_limbs)
+
+    def _side_of_body(self, voxels: Any, params: F64, side: float) -> NDArray[np.bool_]:
+        """Voxels (M,) on one side (+1 right, -1 left) of the body's median plane."""
+        v = np.asarray(voxels, dtype=np.float64)
+        rotation = sk.rotation_matrix(params[sk.TORSO_R])
+        pelvis = self.model.joint_array(params)[sk.ALL_JOINTS.index("pelvis")]
+        return np.asarray(((v - pelvis) @ rotation[:, 0]) * side > 0.0)
 
     def _arm_candidates(self, voxels: Any, voxel_size: float, params: F64,
                         side: float = 0.0) -> NDArray[np.bool_]:
@@ -1145,17 +1294,28 @@ class Tracker:
         wanted = {*s.proposal_limbs, *(_partner(n) for n in s.proposal_limbs)}
         costs = {limb.name: self.limb_cost(objective, params, limb)
                  for limb in LIMBS if limb.name in wanted}
+        # A contact limb's cost is needed only when its proposal gets as far as a refit.
+        for limb in LIMBS:
+            if limb.name in self._proposed_limbs and limb.name not in costs:
+                costs[limb.name] = math.nan
         triggered = {name for name in s.proposal_limbs
                      if costs[name] > max(s.proposal_min_cost,
                                           s.proposal_ratio * costs[_partner(name)])}
         # After a lost frame the fit is no near miss: the big clusters are then the body's
         # own, and proposals into them passed the lost check on poses a metre off (CMU).
         cluster_fraction = None if self.lost_run else s.proposal_cluster_fraction
-        if not triggered and cluster_fraction is None:
+        waiting = {name for name, frames in self._contact_wait.items() if frames > 0}
+        for name in waiting:
+            self._contact_wait[name] -= 1
+        contact = (self._contacts(params) - waiting
+                   if s.proposal_contact and not self.lost_run else set())
+        if not triggered and cluster_fraction is None and not contact:
             return params, 0
         # Only the voxels a proposed limb could reach are queried (the count compared
         # below is over the same voxels): a quarter of the hull's.
-        voxels = np.asarray(voxels)[self._proposal_region(voxels, voxel_size, params)]
+        considered = triggered | contact | (set(s.proposal_limbs) if cluster_fraction is not None
+                                            else set())
+        voxels = np.asarray(voxels)[self._proposal_region(voxels, voxel_size, params, considered)]
         unexplained = self.unexplained(voxels, voxel_size, params)
         count = int(np.count_nonzero(unexplained))
         iterations = 0
@@ -1164,32 +1324,44 @@ class Tracker:
         joints = self.model.joint_array(params)
         down = -sk.rotation_matrix(params[sk.TORSO_R])[:, 2]
         for limb in LIMBS:
-            if limb.name not in s.proposal_limbs:
+            if limb.name not in self._proposed_limbs:
                 continue
+            # A contact proposal: the limb lies on another part.
+            by_contact = limb.name not in triggered and limb.name in contact
             # The cluster trigger is for the worse-fitting limb of the pair only: a lost
             # leg fits worse than its partner even when not by the ratio (1.06-1.27 at the
             # recovered `walk_circle` frames), and it halves the IK starts in ghost frames.
-            if limb.name not in triggered and (
-                    cluster_fraction is None or costs[limb.name] < costs[_partner(limb.name)]):
+            if limb.name not in triggered and not by_contact and (
+                    cluster_fraction is None or limb.name not in s.proposal_limbs
+                    or costs[limb.name] < costs[_partner(limb.name)]):
                 continue
             is_leg = limb.name.endswith("leg")
-            candidates = unexplained if is_leg else unexplained & self._arm_candidates(
-                voxels, voxel_size, params, 1.0 if limb.name[0] == "r" else -1.0)
+            side = 1.0 if limb.name[0] == "r" else -1.0
+            if is_leg:
+                # On contact both legs qualify: the own side keeps the right one from
+                # taking the left one's voxels (the legs swapped).
+                candidates = unexplained & self._side_of_body(voxels, params, side) if (
+                    by_contact) else unexplained
+            else:
+                candidates = unexplained & self._arm_candidates(voxels, voxel_size, params, side)
             point, size = hull_target(joints, voxels, voxel_size, candidates, limb,
                                       s.proposal_min_voxels, self._end_extent[limb.name],
                                       down if is_leg else None)
             self.last_clusters[limb.name] = size
             if point is None:
                 continue
-            if limb.name not in triggered and (
-                    cluster_fraction is None
-                    or size < cluster_fraction * self.limb_voxels(limb, voxel_size)):
+            own_voxels = self.limb_voxels(limb, voxel_size)
+            if by_contact:
+                if size < s.contact_cluster_fraction * own_voxels:
+                    continue
+            elif limb.name not in triggered and (
+                    cluster_fraction is None or size < cluster_fraction * own_voxels):
                 continue
             end = sk.ALL_JOINTS.index(limb.joints[2])
             extent = self._end_extent[limb.name]
             # The cluster trigger fires in most 4-camera frames (ghost volume) and few of
             # its starts pass the gate: those are judged on one IK round (half the cost).
-            gated = limb.name not in triggered
+            gated = limb.name not in triggered and not by_contact
             start = constrain(reach_with_extreme(self.model, params, limb, point,
                                                  rounds=1 if gated else 3, extent=extent),
                               s.limits)
@@ -1209,14 +1381,23 @@ class Tracker:
             iterations += res.iterations
             # The limb's check cost depends on its own and the torso's parameters only,
             # so the fit's cost from the trigger still holds after another limb's change.
-            if self.limb_cost(objective, res.params, limb) >= costs[limb.name]:
-                continue
-            after = self.unexplained(voxels, voxel_size, res.params)
-            after_count = int(np.count_nonzero(after))
-            if after_count < count:
-                self.proposals_accepted += 1
-                params, unexplained, count = res.params, after, after_count
-                joints = self.model.joint_array(params)
+            slack, gain = (s.contact_cost_slack, s.contact_gain * own_voxels) if (
+                by_contact) else (1.0, 0.0)
+            if math.isnan(costs[limb.name]):
+                costs[limb.name] = self.limb_cost(objective, params, limb)
+            accepted = False
+            if self.limb_cost(objective, res.params, limb) < slack * costs[limb.name]:
+                after = self.unexplained(voxels, voxel_size, res.params)
+                after_count = int(np.count_nonzero(after))
+                if after_count < count - gain:
+                    accepted = True
+                    self.proposals_accepted += 1
+                    params, unexplained, count = res.params, after, after_count
+                    joints = self.model.joint_array(params)
+                    # The contact may have ended with this limb's move (the other leg's).
+                    contact &= self._contacts(params)
+            if by_contact and not accepted and s.contact_cooldown:
+                self._contact_wait[limb.name] = s.contact_cooldown
         return params, iterations
 
     def twist_arms(self, objective: Objective, voxels: Any, voxel_size: float,
