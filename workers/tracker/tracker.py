@@ -48,7 +48,7 @@ One frame (paper Fig. 9 and section 4.4)
    at the torso's box), which the one-way objective scores as well as the
    limb on its own voxels: the largest unexplained cluster on the limb's side
    gives the start, and the refit is kept when the limb's cost stays within
-   1.6 times the fit's and the unexplained voxels drop by a fifth of the
+   1.6 times the fit's and the unexplained voxels drop by a tenth of the
    limb's own.
 
 Every stage fits the model's surface offset outwards by ``surface_offset``
@@ -254,7 +254,7 @@ class TrackerSettings:
         ``contact_cost_slack`` (1.6) times the fit's (a limb on another part's
         voxels fits them as well as its own or better: the true leg's refit
         scored 1.3-1.5 times the fit on CMU 01_01) and the unexplained count
-        drops by ``contact_gain`` (0.2) of the limb's own voxels. Not after a
+        drops by ``contact_gain`` (0.1) of the limb's own voxels. Not after a
         lost frame.
     contact_limbs : tuple of str
         The limbs (:data:`LIMBS` names) that get contact proposals.
@@ -263,9 +263,10 @@ class TrackerSettings:
     contact_cluster_fraction, contact_cost_slack, contact_gain : float
         See ``proposal_contact``.
     contact_cooldown : int
-        Frames a limb gets no contact proposal after one was refitted and
-        rejected (with 4 cameras the cluster is often ghost volume, and the
-        same refit would be rejected again on the next frames).
+        Frames (default 1) a limb gets no contact proposal after one was refitted
+        and rejected: with 4 cameras the cluster is often ghost volume, and the
+        same refit would be rejected again on the next frame (3 frames measured:
+        a `walk_circle` leg was lost while it waited).
     arm_twists : tuple of float
         Twist starts (radians about the upper arm) for an arm whose elbow bends
         (:meth:`Tracker.twist_arms`; default empty: off). A nearly straight arm
@@ -323,8 +324,8 @@ class TrackerSettings:
     contact_arm_margin: float = 0.03
     contact_cluster_fraction: float = 0.3
     contact_cost_slack: float = 1.6
-    contact_gain: float = 0.2
-    contact_cooldown: int = 3
+    contact_gain: float = 0.1
+    contact_cooldown: int = 1
     arm_twists: tuple[float, ...] = ()
     arm_twist_flexion: float = 0.3
     arm_twist_every: int = 1
