@@ -403,3 +403,7 @@ def test_settings_reject_bad_contact_values() -> None:
             TrackerSettings(**bad)
     with pytest.raises(ValueError, match="unknown limbs"):
         TrackerSettings(contact_limbs=("tail",))
+    with pytest.raises(ValueError, match="proposal_cost_slack"):
+        TrackerSettings(proposal_cost_slack=0.9)
+    with pytest.raises(ValueError, match="proposal_gain"):
+        TrackerSettings(proposal_gain=-0.1)

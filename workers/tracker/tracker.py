@@ -38,8 +38,9 @@ One frame (paper Fig. 9 and section 4.4)
    of at least that fraction of the leg's own voxel count, is set by two-link
    inverse kinematics to the
    extreme point of that cluster, refitted (a cluster-triggered start only
-   when its check cost is near the fit's), and kept only when both its cost
-   and the unexplained count drop (:meth:`Tracker.propose_limbs`; it recovers
+   when its check cost is near the fit's), and kept when both its cost and
+   the unexplained count drop, or its cost grows by less than 25 % and the
+   count drops by a tenth of the leg's voxels (:meth:`Tracker.propose_limbs`; it recovers
    a knee that stayed bent while the true leg straightened, a local minimum
    no nearby start leaves). The query and the clustering are numba kernels
    (:func:`unexplained_voxels`, :func:`voxel_clusters`). A third trigger
@@ -243,6 +244,13 @@ class TrackerSettings:
         check cost at the inverse-kinematics start is at most this times the
         fit's (the starts whose refit was accepted scored 0.8-1.4 times the fit;
         most ghost-volume proposals 2-4 times): the refit is the dearest step.
+    proposal_cost_slack, proposal_gain : float
+        A refit of the ratio or cluster trigger is kept when both its limb's
+        check cost and the unexplained count drop, or when the cost stays
+        below ``proposal_cost_slack`` (1.25) times the fit's and the count drops
+        by ``proposal_gain`` (0.1) of the limb's own voxels (on CMU and CC clips
+        the true leg's refit scored 1.05-1.2 times a fit lying on other voxels
+        while explaining 130-230 more voxels). A slack of 1 keeps only the first.
     proposal_contact : bool
         Third trigger (default on; :func:`limbs_in_contact`): a limb whose fit lies on
         another body part (the legs' axes closer than ``contact_leg_distance``;
@@ -318,6 +326,8 @@ class TrackerSettings:
     proposal_min_shift: float = 0.06
     proposal_cluster_fraction: float | None = None
     proposal_start_ratio: float = 1.5
+    proposal_cost_slack: float = 1.25
+    proposal_gain: float = 0.1
     proposal_contact: bool = True
     contact_limbs: tuple[str, ...] = ("l_arm", "r_arm", "l_leg", "r_leg")
     contact_leg_distance: float = 0.06
@@ -383,6 +393,10 @@ class TrackerSettings:
             raise ValueError("contact_leg_distance, contact_arm_margin, contact_gain and "
                              "contact_cooldown must be non-negative, contact_cluster_fraction "
                              "positive and contact_cost_slack at least 1")
+        if not (self.proposal_cost_slack >= 1.0 and self.proposal_gain >= 0.0):
+            raise ValueError(f"proposal_cost_slack must be at least 1 and proposal_gain "
+                             f"non-negative, got {self.proposal_cost_slack} and "
+                             f"{self.proposal_gain}")
         if not self.proposal_start_ratio > 0.0:
             raise ValueError(f"proposal_start_ratio must be positive, "
                              f"got {self.proposal_start_ratio}")
@@ -1382,15 +1396,20 @@ class Tracker:
             iterations += res.iterations
             # The limb's check cost depends on its own and the torso's parameters only,
             # so the fit's cost from the trigger still holds after another limb's change.
-            slack, gain = (s.contact_cost_slack, s.contact_gain * own_voxels) if (
-                by_contact) else (1.0, 0.0)
             if math.isnan(costs[limb.name]):
                 costs[limb.name] = self.limb_cost(objective, params, limb)
+            # Kept when both the cost and the unexplained count drop, or (a limb on other
+            # voxels fits them as well as its own) when the cost stays within the slack
+            # and the count drops by the gain.
+            slack, gain = (s.contact_cost_slack, s.contact_gain) if by_contact else (
+                s.proposal_cost_slack, s.proposal_gain)
+            before, cost = costs[limb.name], self.limb_cost(objective, res.params, limb)
             accepted = False
-            if self.limb_cost(objective, res.params, limb) < slack * costs[limb.name]:
+            if cost < slack * before:
                 after = self.unexplained(voxels, voxel_size, res.params)
                 after_count = int(np.count_nonzero(after))
-                if after_count < count - gain:
+                if after_count < count - (0.0 if cost < before and not by_contact
+                                          else gain * own_voxels):
                     accepted = True
                     self.proposals_accepted += 1
                     params, unexplained, count = res.params, after, after_count
