@@ -60,9 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, kw in conditions.items():
         lost, off, in_gap, after, mean, ms = [], [], [], [], [], []
         for seed in range(args.seeds):
-            # The paper's budget of 20 iterations: no third all-DOF stage here.
+            # The paper's budget of 20 iterations: no lead or third all-DOF stage here.
             r = run_take(take, colour=True, seed=seed, rules=rules, torso_iterations=8,
-                         limb_iterations=12, final_iterations=0, **kw)
+                         limb_iterations=12, final_iterations=0, lead_iterations=0, **kw)
             frames = np.array(r.frames)
             e = r.errors_mm
             w = e[:, wrist]
