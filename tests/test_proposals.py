@@ -21,6 +21,7 @@ from workers.tracker.tracker import (
     TrackerSettings,
     limb_voxel_count,
     limbs_in_contact,
+    proposal_count_limit,
     segment_distance,
     unexplained_voxels,
     voxel_clusters,
@@ -407,3 +408,20 @@ def test_settings_reject_bad_contact_values() -> None:
         TrackerSettings(proposal_cost_slack=0.9)
     with pytest.raises(ValueError, match="proposal_gain"):
         TrackerSettings(proposal_gain=-0.1)
+
+
+def test_proposal_count_limit_trades_cost_for_explained_voxels() -> None:
+    # Strict (ratio and cluster triggers): a cheaper refit needs only a lower count.
+    assert proposal_count_limit(0.02, 0.015, 500, 800, 1.25, 0.1) == 500.0
+    # A dearer refit within the slack must explain a tenth of the limb's voxels more.
+    assert proposal_count_limit(0.02, 0.022, 500, 800, 1.25, 0.1) == pytest.approx(420.0)
+    # Beyond the slack nothing is kept, whatever the count.
+    assert proposal_count_limit(0.02, 0.026, 500, 800, 1.25, 0.1) is None
+    # A slack of 1 is the strict rule alone.
+    assert proposal_count_limit(0.02, 0.021, 500, 800, 1.0, 0.1) is None
+    # Contact (not strict): even a cheaper refit must explain the gain.
+    assert proposal_count_limit(0.02, 0.015, 500, 800, 1.6, 0.1, strict=False) == (
+        pytest.approx(420.0))
+    assert proposal_count_limit(0.02, 0.031, 500, 800, 1.6, 0.1, strict=False) == (
+        pytest.approx(420.0))
+    assert proposal_count_limit(0.02, 0.033, 500, 800, 1.6, 0.1, strict=False) is None

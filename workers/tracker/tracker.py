@@ -781,6 +781,44 @@ def limbs_in_contact(joints: Any, params: Any, torso_box: tuple[Any, Any],
     return tuple(out)
 
 
+def proposal_count_limit(cost_before: float, cost_after: float, count_before: int,
+                         own_voxels: int, slack: float, gain: float,
+                         strict: bool = True) -> float | None:
+    """The unexplained-voxel count a proposal's refit must stay below to replace the fit.
+
+    A one-way cost (model to hull) cannot tell a limb on its own voxels from one on
+    another part's, so the count of hull voxels left unexplained decides with it:
+    the refit is kept when its cost and the count both drop (``strict``: the ratio
+    and cluster triggers), or when its cost stays below ``slack`` times the fit's
+    and the count drops by ``gain`` of the limb's own voxels.
+
+    Parameters
+    ----------
+    cost_before, cost_after : float
+        The limb's check cost (mean distance, metres) at the fit and at the refit.
+    count_before : int
+        Unexplained voxels at the fit.
+    own_voxels : int
+        The limb's own voxel count (:func:`limb_voxel_count`).
+    slack, gain : float
+        See ``TrackerSettings.proposal_cost_slack`` / ``contact_cost_slack`` and
+        ``proposal_gain`` / ``contact_gain``.
+    strict : bool
+        Whether a refit that lowers the cost needs only a lower count.
+
+    Returns
+    -------
+    float or None
+        The count to stay below; None when the refit's cost rules it out (the
+        count need not be computed).
+    """
+    if not cost_after < slack * cost_before:
+        return None
+    if strict and cost_after < cost_before:
+        return float(count_before)
+    return count_before - gain * own_voxels
+
+
 def hull_target(joints: Any, voxels: Any, voxel_size: float, unexplained: Any, limb: Limb,
                 min_voxels: int, end_extent: float,
                 down: Any = None) -> tuple[F64 | None, int]:
@@ -1398,18 +1436,16 @@ class Tracker:
             # so the fit's cost from the trigger still holds after another limb's change.
             if math.isnan(costs[limb.name]):
                 costs[limb.name] = self.limb_cost(objective, params, limb)
-            # Kept when both the cost and the unexplained count drop, or (a limb on other
-            # voxels fits them as well as its own) when the cost stays within the slack
-            # and the count drops by the gain.
             slack, gain = (s.contact_cost_slack, s.contact_gain) if by_contact else (
                 s.proposal_cost_slack, s.proposal_gain)
-            before, cost = costs[limb.name], self.limb_cost(objective, res.params, limb)
+            limit = proposal_count_limit(costs[limb.name],
+                                         self.limb_cost(objective, res.params, limb), count,
+                                         own_voxels, slack, gain, strict=not by_contact)
             accepted = False
-            if cost < slack * before:
+            if limit is not None:
                 after = self.unexplained(voxels, voxel_size, res.params)
                 after_count = int(np.count_nonzero(after))
-                if after_count < count - (0.0 if cost < before and not by_contact
-                                          else gain * own_voxels):
+                if after_count < limit:
                     accepted = True
                     self.proposals_accepted += 1
                     params, unexplained, count = res.params, after, after_count
