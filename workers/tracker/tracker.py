@@ -263,7 +263,7 @@ class TrackerSettings:
         voxels fits them as well as its own or better: the true leg's refit
         scored 1.3-1.5 times the fit on CMU 01_01) and the unexplained count
         drops by ``contact_gain`` (0.1) of the limb's own voxels. Not after a
-        lost frame.
+        lost frame; a part of the hull proposals (off with ``hull_proposals``).
     contact_limbs : tuple of str
         The limbs (:data:`LIMBS` names) that get contact proposals.
     contact_leg_distance, contact_arm_margin : float
