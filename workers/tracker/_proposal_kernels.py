@@ -3,7 +3,8 @@
 :func:`workers.tracker.tracker.voxel_clusters`, which validate shapes, dtypes and units).
 
 Unexplained voxels: the posed surface points are sorted into a dense grid of
-cubic cells whose edge is at least the query radius, so every point within the
+cubic cells whose edge is at least the query radius (the closest-voxel search's
+counting sort, ``_nearest_kernels.build_grid``), so every point within the
 radius of a voxel lies in the voxel's cell or one of its 26 neighbours; a
 voxel's scan stops at the first point within the radius (the question is
 "any?", not "which is closest?").
@@ -18,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from workers.tracker._nearest_kernels import bounds
+from workers.tracker._nearest_kernels import bounds, build_grid
 
 
 @njit(cache=True)
@@ -59,23 +60,8 @@ def unexplained_mask(points: np.ndarray, voxels: np.ndarray, radius: float,
         dims[a] = int((hi[a] - lo[a]) / cell) + 1
     nx, ny, nz = dims[0], dims[1], dims[2]
     start = np.zeros(nx * ny * nz + 1, dtype=np.int64)
-    flat = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        ix = min(int((points[i, 0] - lo[0]) / cell), nx - 1)
-        iy = min(int((points[i, 1] - lo[1]) / cell), ny - 1)
-        iz = min(int((points[i, 2] - lo[2]) / cell), nz - 1)
-        f = (ix * ny + iy) * nz + iz
-        flat[i] = f
-        start[f + 1] += 1
-    for c in range(nx * ny * nz):
-        start[c + 1] += start[c]
-    fill = start[:-1].copy()
     sorted_points = np.empty((n, 3))
-    for i in range(n):
-        j = fill[flat[i]]
-        fill[flat[i]] += 1
-        for a in range(3):
-            sorted_points[j, a] = points[i, a]
+    build_grid(points, lo, cell, dims, start, np.empty(n, dtype=np.int64), sorted_points)
     r2 = radius * radius
     for q in range(voxels.shape[0]):
         qx, qy, qz = float(voxels[q, 0]), float(voxels[q, 1]), float(voxels[q, 2])
