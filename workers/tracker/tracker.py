@@ -1282,12 +1282,17 @@ class Tracker:
                                     s.contact_leg_distance, s.contact_arm_margin)
                    ) & set(s.contact_limbs)
 
-    def _side_of_body(self, voxels: Any, params: F64, side: float) -> NDArray[np.bool_]:
-        """Voxels (M,) on one side (+1 right, -1 left) of the body's median plane."""
+    def _body_frame(self, voxels: Any, params: F64) -> F64:
+        """Voxels (M, 3) in the body frame at ``params``: from the pelvis, x right, y
+        forward, z up (metres)."""
         v = np.asarray(voxels, dtype=np.float64)
         rotation = sk.rotation_matrix(params[sk.TORSO_R])
         pelvis = self.model.joint_array(params)[sk.ALL_JOINTS.index("pelvis")]
-        return np.asarray(((v - pelvis) @ rotation[:, 0]) * side > 0.0)
+        return (v - pelvis) @ rotation
+
+    def _side_of_body(self, voxels: Any, params: F64, side: float) -> NDArray[np.bool_]:
+        """Voxels (M,) on one side (+1 right, -1 left) of the body's median plane."""
+        return np.asarray(self._body_frame(voxels, params)[:, 0] * side > 0.0)
 
     def _arm_candidates(self, voxels: Any, voxel_size: float, params: F64,
                         side: float = 0.0) -> NDArray[np.bool_]:
@@ -1300,10 +1305,7 @@ class Tracker:
         the torso's, the other arm's and the thighs' ghost volumes, whose extreme
         points are no hand.
         """
-        v = np.asarray(voxels, dtype=np.float64)
-        rotation = sk.rotation_matrix(params[sk.TORSO_R])
-        pelvis = self.model.joint_array(params)[sk.ALL_JOINTS.index("pelvis")]
-        local = (v - pelvis) @ rotation            # body frame: x right, y forward, z up
+        local = self._body_frame(voxels, params)
         lo, hi = self._torso_box
         grow = float(voxel_size)
         in_torso = np.all((local >= lo - grow) & (local <= hi + grow), axis=1)
@@ -1345,12 +1347,9 @@ class Tracker:
         """
         s = self.settings
         wanted = {*s.proposal_limbs, *(_partner(n) for n in s.proposal_limbs)}
+        # A contact limb's cost is computed only when its proposal gets as far as a refit.
         costs = {limb.name: self.limb_cost(objective, params, limb)
                  for limb in LIMBS if limb.name in wanted}
-        # A contact limb's cost is needed only when its proposal gets as far as a refit.
-        for limb in LIMBS:
-            if limb.name in self._proposed_limbs and limb.name not in costs:
-                costs[limb.name] = math.nan
         triggered = {name for name in s.proposal_limbs
                      if costs[name] > max(s.proposal_min_cost,
                                           s.proposal_ratio * costs[_partner(name)])}
@@ -1434,7 +1433,7 @@ class Tracker:
             iterations += res.iterations
             # The limb's check cost depends on its own and the torso's parameters only,
             # so the fit's cost from the trigger still holds after another limb's change.
-            if math.isnan(costs[limb.name]):
+            if limb.name not in costs:
                 costs[limb.name] = self.limb_cost(objective, params, limb)
             slack, gain = (s.contact_cost_slack, s.contact_gain) if by_contact else (
                 s.proposal_cost_slack, s.proposal_gain)
@@ -1500,12 +1499,8 @@ class Tracker:
             self._bent_frames[limb.name] = bent + 1
             if bent % s.arm_twist_every:
                 continue
-            root, reach = limb_reach(self.model.joint_array(params), limb,
-                                     self._end_extent[limb.name], voxel_size)
-            offsets = v - root
-            region = v[(np.einsum("ij,ij->i", offsets, offsets) <= reach * reach)
-                       & self._arm_candidates(v, voxel_size, params,
-                                              1.0 if limb.name[0] == "r" else -1.0)]
+            region = v[self._proposal_region(v, voxel_size, params, {limb.name})
+                       & self._side_of_body(v, params, 1.0 if limb.name[0] == "r" else -1.0)]
             best_cost = self.limb_cost(objective, params, limb)
             best_count = int(np.count_nonzero(self.unexplained(region, voxel_size, params)))
             rotation = sk.rotation_matrix(params[limb.ball])
@@ -1632,5 +1627,6 @@ def joint_array(model: BodyModel, params: Any) -> F64:
 
 __all__ = ["LIMBS", "OPTIMIZERS", "FrameResult", "Limb", "Tracker", "TrackerSettings",
            "TrajectorySmoother", "end_extent", "hull_target", "joint_array", "limb_alternatives",
-           "limb_voxel_count", "make_optimizer", "reach_with_extreme", "smooth_trajectory",
-           "two_link_ik", "unexplained_voxels", "voxel_clusters"]
+           "limb_reach", "limb_voxel_count", "limbs_in_contact", "make_optimizer",
+           "proposal_count_limit", "reach_with_extreme", "segment_distance",
+           "smooth_trajectory", "two_link_ik", "unexplained_voxels", "voxel_clusters"]
