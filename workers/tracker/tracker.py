@@ -609,6 +609,14 @@ def _finite_points(name: str, points: Any) -> F64:
     return array
 
 
+def _check_metres(name: str, value: Any) -> float:
+    """``value`` as a positive finite number of metres, or ValueError naming it."""
+    if not (isinstance(value, (int, float, np.floating, np.integer))
+            and math.isfinite(value) and value > 0.0):
+        raise ValueError(f"{name} must be a positive number of metres, got {value!r}")
+    return float(value)
+
+
 def unexplained_voxels(surface_points: Any, voxels: Any, radius: float) -> NDArray[np.bool_]:
     """Which voxels lie farther than ``radius`` from every posed model surface point.
 
@@ -637,14 +645,12 @@ def unexplained_voxels(surface_points: Any, voxels: Any, radius: float) -> NDArr
         On arrays that are not (N, 3) / (M, 3) finite numbers, or a radius that is
         not a positive finite number of metres.
     """
-    if not (isinstance(radius, (int, float, np.floating, np.integer))
-            and math.isfinite(radius) and radius > 0.0):
-        raise ValueError(f"radius must be a positive number of metres, got {radius!r}")
+    radius = _check_metres("radius", radius)
     points = _finite_points("surface_points", surface_points)
     queries = _finite_points("voxels", voxels)
     out = np.ones(len(queries), dtype=bool)
     if len(points) and len(queries):
-        _proposal_kernels.unexplained_mask(points, queries, float(radius), MAX_QUERY_CELLS, out)
+        _proposal_kernels.unexplained_mask(points, queries, radius, MAX_QUERY_CELLS, out)
     return out
 
 
@@ -673,13 +679,11 @@ def voxel_clusters(voxels: Any, voxel_size: float) -> tuple[NDArray[np.int64], N
         On a non-(M, 3) or non-finite array or a voxel size that is not a positive
         number of metres.
     """
-    if not (isinstance(voxel_size, (int, float, np.floating, np.integer))
-            and math.isfinite(voxel_size) and voxel_size > 0.0):
-        raise ValueError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
+    voxel_size = _check_metres("voxel_size", voxel_size)
     v = _finite_points("voxels", voxels)
     if not len(v):
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    cells = np.rint((v - v.min(axis=0)) / float(voxel_size)).astype(np.int64)
+    cells = np.rint((v - v.min(axis=0)) / voxel_size).astype(np.int64)
     extent = cells.max(axis=0) + 1
     if float(np.prod(extent.astype(np.float64))) > 1 << 27:
         raise ValueError(f"voxels span {extent.tolist()} cells of {voxel_size} m: "
@@ -962,8 +966,7 @@ def limb_voxel_count(model: BodyModel, limb: Limb, voxel_size: float) -> int:
         the limb's parts at the rest pose (vertices ~1 cm apart: exact for voxels
         of ~2 cm and more).
     """
-    if not (math.isfinite(voxel_size) and voxel_size > 0.0):
-        raise ValueError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
+    voxel_size = _check_metres("voxel_size", voxel_size)
     ids = np.concatenate([model.vertices_of_part(part) for part in limb.parts])
     ids = ids[model.surface_mask[ids]]
     cells = np.floor(model.skin(sk.rest_params(), ids) / voxel_size).astype(np.int64)
