@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -161,6 +161,50 @@ def test_constrained_gradient_reproduces_the_projected_step() -> None:
     # A zero step size gives a zero constrained gradient, not a division by zero.
     zero = constrained_gradient(np.ones(24), np.ones(24), np.zeros(24))
     assert np.all(zero == 0.0)
+
+
+def _reference_smd(problem: _Quadratic, start: np.ndarray, free: np.ndarray,
+                   settings: SMDSettings, iterations: int) -> tuple[np.ndarray, list[float]]:
+    """Eqs. (2)-(6) with lambda = 0 written out in numpy, one step at a time."""
+    kind = PARAM_KIND
+    mu = np.asarray(settings.mu)[kind]
+    a = np.asarray(settings.initial_step)[kind] * free
+    a_max = np.asarray(settings.max_step)[kind]
+    assert settings.max_change is not None
+    cap = np.where(kind == 0, settings.max_change[0], settings.max_change[1])
+    p, v, costs = constrain(start), np.zeros(24), []
+    for i in range(iterations):
+        ev = problem.evaluate(p, np.arange(3))
+        costs.append(ev.cost)
+        g = ev.gradient * free
+        if i > 0:
+            a = np.minimum(a * np.maximum(0.5, 1.0 + mu * v * g), a_max)     # (3)
+        projected = constrain(p - np.clip(a * g, -cap, cap))                  # (2), (5)
+        v = a * constrained_gradient(p, projected, a)                         # (6), (4)
+        p = projected
+    return p, costs
+
+
+def test_smd_iteration_kernel_equals_the_equations_written_out() -> None:
+    # The lambda = 0 path runs one numba kernel per iteration; with the projection
+    # (an elbow driven past its limit), the step clip and frozen parameters all active.
+    problem, start = _quadratic_problem()
+    problem.target[20] = 3.0
+    problem.target[6:9] += (0.4, -0.3, 0.9)
+    free = np.ones(24)
+    free[[1, 4, 13]] = 0.0
+    settings = SMDSettings(max_change=(0.01, 0.1), step_tolerance=(0.0, 0.0))
+    res = SMD(settings).minimise(problem, start, free.astype(bool), (),  # type: ignore[arg-type]
+                                 _NoSampler(), np.random.default_rng(0), 40)
+    expected, costs = _reference_smd(problem, start, free, settings, 40)
+    np.testing.assert_allclose(res.params, expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(res.costs, costs, rtol=1e-12)
+    assert res.params[20] == pytest.approx(np.radians(150.0), abs=1e-6)
+    assert res.params[1] == start[1] and res.params[13] == constrain(start)[13]
+    wide = replace(settings, max_change=(1.0, 1.0))
+    unclipped = SMD(wide).minimise(problem, start, free.astype(bool), (),  # type: ignore[arg-type]
+                                   _NoSampler(), np.random.default_rng(0), 40)
+    assert not np.allclose(unclipped.costs[:10], res.costs[:10])  # the clip was active
 
 
 def test_smd_keeps_parameters_feasible() -> None:

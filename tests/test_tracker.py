@@ -14,7 +14,8 @@ from workers.synth.motions import procedural_motion
 from workers.tracker.colour import ColourModel, ColourSettings, bgr_to_yuv, kmeans
 from workers.tracker.mesh import PARTS, vertex_normals
 from workers.tracker.model import BodyModel
-from workers.tracker.objective import Objective, offset_model
+from workers.tracker.nearest import VoxelGrid
+from workers.tracker.objective import ColourSelection, Objective, offset_model
 from workers.tracker.sampling import (
     DEFAULT_QUOTAS,
     LIMB_PARTS,
@@ -73,6 +74,55 @@ def test_gradient_matches_finite_differences(model: BodyModel, offset: float) ->
     unit = (points - targets) / np.linalg.norm(points - targets, axis=1)[:, None]
     np.testing.assert_allclose(ev.rows, np.einsum("nij,ni->nj", jac, unit), atol=1e-12)
     assert ev.cost == pytest.approx(np.linalg.norm(points - targets, axis=1).mean())
+
+
+@pytest.mark.parametrize("colour", [False, True])
+def test_fused_evaluation_equals_skinning_search_and_rows_apart(model: BodyModel,
+                                                                 colour: bool) -> None:
+    # Objective.evaluate runs skinning, the closest-voxel search and the rows in one
+    # kernel; the reference composes the public, separately tested pieces.
+    rng = np.random.default_rng(11)
+    truth = sk.spread_arms_params((0.1, -0.1, 0.0))
+    fitted = offset_model(model, 0.5 * VOXEL)
+    voxels = perfect_hull(model, truth)
+    selection = None
+    if colour:
+        classes = rng.integers(0, 3, model.n_vertices)
+        selection = ColourSelection(classes, rng.random((len(voxels), 3)) < 0.6)
+    objective = Objective(fitted, voxels, VOXEL, max_distance=0.05, colour=selection)
+    ids = StochasticSampler(model).draw(rng, ("torso", *LIMB_PARTS))
+    p = truth + rng.normal(0.0, 0.05, 24)
+    ev = objective.evaluate(p, ids)
+    points, jac = fitted.skin_with_jacobian(p, ids)
+    grid = VoxelGrid(voxels, cell_size=2.0 * VOXEL)
+    if selection is None:
+        index, dist = grid.nearest(points, max_distance=0.05)
+    else:
+        index, dist = grid.nearest(points, classes=selection.vertex_class[ids],
+                                   compatible=selection.compatible, max_distance=0.05)
+    assert 0 < np.count_nonzero(index < 0) < len(ids)  # unmatched samples on both paths
+    np.testing.assert_array_equal(ev.voxel_index, index)
+    np.testing.assert_array_equal(ev.distances, dist)
+    np.testing.assert_allclose(ev.points, points, rtol=0, atol=1e-15)
+    matched = index >= 0
+    unit = np.zeros_like(points)
+    unit[matched] = (points[matched] - grid.voxels[index[matched]]) / dist[matched, None]
+    rows = np.einsum("nij,ni->nj", jac, unit)
+    np.testing.assert_allclose(ev.rows, rows, atol=1e-12)
+    np.testing.assert_allclose(ev.gradient, rows.sum(axis=0), atol=1e-12)
+    assert ev.cost == pytest.approx(np.where(matched, dist, 0.05).mean(), rel=1e-12)
+    bad = p.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        objective.evaluate(bad, ids)
+    with pytest.raises(ValueError, match="vertex_ids must lie"):
+        objective.evaluate(p, np.array([0, model.n_vertices]))
+    with pytest.raises(ValueError, match="integers"):
+        objective.evaluate(p, ids.astype(float))
+    if selection is not None:
+        unclassed = ColourSelection(np.full(model.n_vertices, -1), selection.compatible)
+        with pytest.raises(ValueError, match="colour class"):
+            Objective(fitted, voxels, VOXEL, colour=unclassed).evaluate(p, ids)
 
 
 def test_inside_weight_scales_the_gradient_of_samples_inside_the_hull(model: BodyModel) -> None:

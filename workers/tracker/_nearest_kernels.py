@@ -61,6 +61,16 @@ def build_grid(points: np.ndarray, origin: np.ndarray, cell: float, dims: np.nda
 
 
 @njit(cache=True)
+def _axis_gap(q: float, lo: float, cell: float) -> float:
+    """Distance along one axis from ``q`` to the cell interval [lo, lo + cell]."""
+    if q < lo:
+        return lo - q
+    if q > lo + cell:
+        return q - lo - cell
+    return 0.0
+
+
+@njit(cache=True)
 def _scan_cell(c: int, qx: float, qy: float, qz: float, cell_start: np.ndarray,
                order: np.ndarray, sorted_points: np.ndarray, mode: int, mask: np.ndarray,
                compatible: np.ndarray, cls: int, best_d2: float, best_idx: int
@@ -100,9 +110,14 @@ def query_grid(queries: np.ndarray, origin: np.ndarray, cell: float, dims: np.nd
     cell lies farther than the best distance found: an unvisited cell is
     beyond one of the faces of the visited block that still has cells behind
     it, so the smallest distance from the query to those faces bounds it.
+    Within a shell, a cell (or a whole row of cells) whose box lies farther
+    from the query than the best match so far is skipped: most of the 26
+    neighbours of the query's cell, once its own cell gave a close voxel.
     """
     nx, ny, nz = dims[0], dims[1], dims[2]
     n_max = max(nx, max(ny, nz))
+    # Squared metres: absorbs the rounding of the cell boxes' corners (~1e-16 m).
+    slack = 1e-12
     for q in range(queries.shape[0]):
         qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
         cls = classes[q] if mode == 2 else 0
@@ -119,22 +134,36 @@ def query_grid(queries: np.ndarray, origin: np.ndarray, cell: float, dims: np.nd
             z0, z1 = max(cz - k, 0), min(cz + k, nz - 1)
             for ix in range(x0, x1 + 1):
                 edge_x = ix == cx - k or ix == cx + k
+                gx = _axis_gap(qx, origin[0] + ix * cell, cell)
+                gx2 = gx * gx
+                if gx2 > best_d2 + slack:
+                    continue
                 for iy in range(y0, y1 + 1):
+                    gy = _axis_gap(qy, origin[1] + iy * cell, cell)
+                    gxy2 = gx2 + gy * gy
+                    # A cell whose box lies farther than the best match holds no closer
+                    # (nor tied) point: skip it.
+                    if gxy2 > best_d2 + slack:
+                        continue
                     base = (ix * ny + iy) * nz
                     if edge_x or iy == cy - k or iy == cy + k:
                         for iz in range(z0, z1 + 1):
+                            gz = _axis_gap(qz, origin[2] + iz * cell, cell)
+                            if gxy2 + gz * gz > best_d2 + slack:
+                                continue
                             best_d2, best_idx = _scan_cell(
                                 base + iz, qx, qy, qz, cell_start, order, sorted_points, mode,
                                 mask, compatible, cls, best_d2, best_idx)
                     else:
                         # Inside the shell's x-y extent only the two z faces are new.
-                        if cz - k >= 0:
+                        for iz in (cz - k, cz + k):
+                            if iz < 0 or iz > nz - 1 or (k == 0 and iz != cz - k):
+                                continue
+                            gz = _axis_gap(qz, origin[2] + iz * cell, cell)
+                            if gxy2 + gz * gz > best_d2 + slack:
+                                continue
                             best_d2, best_idx = _scan_cell(
-                                base + cz - k, qx, qy, qz, cell_start, order, sorted_points,
-                                mode, mask, compatible, cls, best_d2, best_idx)
-                        if k > 0 and cz + k <= nz - 1:
-                            best_d2, best_idx = _scan_cell(
-                                base + cz + k, qx, qy, qz, cell_start, order, sorted_points,
+                                base + iz, qx, qy, qz, cell_start, order, sorted_points,
                                 mode, mask, compatible, cls, best_d2, best_idx)
             bound = math.inf
             if cx - k - 1 >= 0:

@@ -250,7 +250,8 @@ def limits_preset(name: str) -> JointLimits:
 _DEFAULT_ARRAY = JointLimits().as_array()
 
 
-def _limits_array(limits: JointLimits | None) -> F64:
+def limits_array(limits: JointLimits | None) -> F64:
+    """The (22,) radians array of :func:`~workers.tracker._kernels.constrain` (defaults if None)."""
     return _DEFAULT_ARRAY if limits is None else limits.as_array()
 
 
@@ -272,7 +273,7 @@ def constrain(params: Any, limits: JointLimits | None = None) -> F64:
     """
     p = check_params(params)
     out = np.empty(24)
-    _kernels.constrain(p, _limits_array(limits), FEASIBILITY_TOLERANCE, out)
+    _kernels.constrain(p, limits_array(limits), FEASIBILITY_TOLERANCE, out)
     return out
 
 
@@ -280,7 +281,7 @@ def is_feasible(params: Any, limits: JointLimits | None = None) -> bool:
     """Whether ``params`` (24,) satisfies every joint limit (within the tolerance)."""
     p = check_params(params)
     out = np.empty(24)
-    return int(_kernels.constrain(p, _limits_array(limits), FEASIBILITY_TOLERANCE, out)) == 0
+    return int(_kernels.constrain(p, limits_array(limits), FEASIBILITY_TOLERANCE, out)) == 0
 
 
 def swing_twist(rotation_vector: Any, side: str) -> tuple[float, float, float]:
@@ -397,5 +398,5 @@ def from_hip_angles(flexion: float, abduction: float, external_rotation: float,
 
 
 __all__ = ["FEASIBILITY_TOLERANCE", "PRESETS", "JointLimits", "codman_offset", "constrain",
-           "from_hip_angles", "from_swing_twist", "hip_angles", "is_feasible", "limits_preset",
-           "swing_twist"]
+           "from_hip_angles", "from_swing_twist", "hip_angles", "is_feasible", "limits_array",
+           "limits_preset", "swing_twist"]

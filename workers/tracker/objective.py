@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from service.skeleton import N_PARAMS
 from workers.tracker import _objective_kernels
 from workers.tracker.mesh import vertex_normals
 from workers.tracker.model import BodyModel
@@ -70,6 +71,9 @@ I64 = NDArray[np.int64]
 
 #: Distances below this (metres) give no direction; such samples add no gradient.
 _TINY_DISTANCE = 1e-9
+
+_NO_CLASSES = np.zeros(1, dtype=np.int64)
+_NO_COMPATIBLE = np.zeros((1, 1), dtype=np.bool_)
 
 
 @dataclass(frozen=True)
@@ -174,6 +178,9 @@ class Objective:
             if colour.vertex_class.shape != (model.n_vertices,):
                 raise ValueError(f"colour.vertex_class must have shape ({model.n_vertices},)")
         self.colour = colour
+        if colour is not None:
+            self._vertex_class = np.ascontiguousarray(colour.vertex_class, dtype=np.int64)
+            self._compatible = np.ascontiguousarray(colour.compatible, dtype=np.bool_)
         if not 0.0 <= inside_weight <= 1.0:
             raise ValueError(f"inside_weight must lie in [0, 1], got {inside_weight}")
         self.inside_weight = float(inside_weight)
@@ -206,9 +213,15 @@ class Objective:
 
     def evaluate(self, params: Any, vertex_ids: Any) -> Evaluation:
         """Cost, gradient and per-sample rows at ``params`` (24,) for ``vertex_ids`` (N,)."""
-        ids = np.ascontiguousarray(vertex_ids, dtype=np.int64)
+        raw = np.asarray(vertex_ids)
+        if raw.ndim != 1 or (raw.size and raw.dtype.kind not in "iu"):
+            raise ValueError(f"vertex_ids must be a 1-D array of integers, got "
+                             f"{raw.dtype} {raw.shape}")
+        ids = np.ascontiguousarray(raw, dtype=np.int64)
         if ids.size == 0:
             raise ValueError("vertex_ids must not be empty")
+        if self._normals is None:
+            return self._evaluate_fused(params, ids)
         points, jac = self.model.skin_with_jacobian(params, ids)
         index, dist = self.match(points, ids)
         rows = np.empty((len(ids), jac.shape[2]))
@@ -219,6 +232,37 @@ class Objective:
                                                 rows, gradient)
         return Evaluation(float(cost), gradient, rows, dist, index, ids, points)
 
+    def _evaluate_fused(self, params: Any, ids: I64) -> Evaluation:
+        # The optimisers' hot path: one kernel call instead of four, the same numbers
+        # as skin_with_jacobian + match + distance_rows (tests/test_tracker.py).
+        p = np.ascontiguousarray(params, dtype=np.float64)
+        if p.shape != (N_PARAMS,):
+            raise ValueError(f"params must have shape ({N_PARAMS},), got {p.shape}")
+        n = len(ids)
+        points = np.empty((n, 3))
+        jac = np.empty((n, 3, N_PARAMS))
+        index = np.empty(n, dtype=np.int64)
+        dist = np.empty(n)
+        rows = np.empty((n, N_PARAMS))
+        gradient = np.empty(N_PARAMS)
+        m, g = self.model, self.grid
+        mode, vertex_class, compatible = 0, _NO_CLASSES, _NO_COMPATIBLE
+        if self.colour is not None:
+            mode, vertex_class, compatible = 2, self._vertex_class, self._compatible
+        status, cost = _objective_kernels.evaluate_sample(
+            p, m._skeleton, m._seg_params, m._seg_param_count, ids, m._segments, m._weights,
+            m._local, g._origin, g.cell_size, g._dims, g._cell_start, g._order, g._sorted,
+            g.voxels, mode, vertex_class, compatible, self.max_distance, _TINY_DISTANCE,
+            np.ones(n), points, jac, index, dist, rows, gradient)
+        if status == 1:
+            raise ValueError("params must be finite (metres and radians)")
+        if status == 2:
+            raise ValueError(f"vertex_ids must lie in [0, {m.n_vertices}), got "
+                             f"{int(ids.min())}..{int(ids.max())}")
+        if status == 3:
+            raise ValueError("every sampled vertex needs a colour class in [0, "
+                             f"{self._compatible.shape[1]})")
+        return Evaluation(float(cost), gradient, rows, dist, index, ids, points)
 
     def _weights(self, params: Any, ids: I64, points: F64, index: I64) -> F64:
         weights = np.ones(len(ids))

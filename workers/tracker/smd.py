@@ -62,7 +62,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from service import skeleton as sk
-from workers.tracker.limits import JointLimits, constrain
+from workers.tracker import _smd_kernels
+from workers.tracker.limits import FEASIBILITY_TOLERANCE, JointLimits, constrain, limits_array
 from workers.tracker.objective import Evaluation, Objective
 from workers.tracker.sampling import Sampler
 
@@ -239,6 +240,8 @@ class SMD:
         self._max_change: F64 | None = None
         if s.max_change is not None:
             self._max_change = np.where(self._rotation, s.max_change[1], s.max_change[0])
+        self._clip = self._max_change if self._max_change is not None else np.zeros(sk.N_PARAMS)
+        self._limits = limits_array(limits)
 
     def minimise(self, objective: Objective, params: F64, free: B, parts: Sequence[str],
                  sampler: Sampler, rng: np.random.Generator,
@@ -261,10 +264,29 @@ class SMD:
         ev: Evaluation | None = None
         it = 0
         recent: list[F64] = []
+        fused = s.lam == 0.0
+        stepped = np.empty(sk.N_PARAMS)
+        projected = np.empty(sk.N_PARAMS)
         for it in range(1, max_iterations + 1):
             ids = sampler.draw(rng, parts)
             ev = objective.evaluate(p, ids)
             costs.append(ev.cost)
+            if fused:
+                # Eqs. (2)-(6) with lambda = 0 in one kernel call, in place on p, a, v.
+                p = p.copy()
+                largest_t, largest_r = _smd_kernels.smd_step(
+                    p, np.ascontiguousarray(ev.gradient, dtype=np.float64), freef, a, v,
+                    self._mu, self._a_max, self._clip, self._max_change is not None, it > 1,
+                    self._rotation, self._limits, FEASIBILITY_TOLERANCE, stepped, projected)
+                if s.average_last > 1:
+                    recent.append(p)
+                    del recent[:-s.average_last]
+                small = largest_t < s.step_tolerance[0] and largest_r < s.step_tolerance[1]
+                quiet = quiet + 1 if small else 0
+                if it >= s.min_iterations and quiet >= s.patience:
+                    converged = True
+                    break
+                continue
             g = ev.gradient * freef
             if it > 1:
                 a = a * np.maximum(0.5, 1.0 + self._mu * v * g)
