@@ -23,6 +23,7 @@ from workers.tracker.sampling import (
     SamplingRules,
     StochasticSampler,
 )
+from workers.tracker.smd import ALL_FREE, SMD, SMDSettings
 from workers.tracker.tracker import (
     LIMBS,
     FrameResult,
@@ -123,6 +124,45 @@ def test_fused_evaluation_equals_skinning_search_and_rows_apart(model: BodyModel
         unclassed = ColourSelection(np.full(model.n_vertices, -1), selection.compatible)
         with pytest.raises(ValueError, match="colour class"):
             Objective(fitted, voxels, VOXEL, colour=unclassed).evaluate(p, ids)
+
+
+class _Delegating:
+    """A sampler that is no StochasticSampler (SMD then iterates in Python)."""
+
+    def __init__(self, inner: StochasticSampler) -> None:
+        self.inner = inner
+
+    def draw(self, rng: np.random.Generator, parts: Any) -> np.ndarray:
+        return self.inner.draw(rng, parts)
+
+
+@pytest.mark.parametrize("average_last", [1, 5])
+def test_whole_stage_kernel_equals_the_iteration_by_iteration_loop(model: BodyModel,
+                                                                   average_last: int) -> None:
+    # SMD runs a stage in one kernel call when the sampler is stochastic; the same
+    # draws from the same generator and the same steps as the Python loop around
+    # the per-iteration kernels (itself tested against SMD's equations in test_smd).
+    truth = sk.spread_arms_params((0.05, 0.0, 0.3))
+    fitted = offset_model(model, 0.5 * VOXEL)
+    objective = Objective(fitted, perfect_hull(model, truth), VOXEL)
+    start = truth + np.random.default_rng(2).normal(0.0, 0.04, 24)
+    sampler = StochasticSampler(model)
+    smd = SMD(SMDSettings(average_last=average_last, max_change=(0.02, 0.05)))
+    parts = ("torso", *LIMB_PARTS)
+    fast = smd.minimise(objective, start, ALL_FREE, parts, sampler, np.random.default_rng(7), 30)
+    slow = smd.minimise(objective, start, ALL_FREE, parts, _Delegating(sampler),
+                        np.random.default_rng(7), 30)
+    assert fast.iterations == slow.iterations and fast.converged == slow.converged
+    np.testing.assert_allclose(fast.params, slow.params, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(fast.costs, slow.costs, rtol=1e-12)
+    assert fast.last is not None and slow.last is not None
+    np.testing.assert_array_equal(fast.last.vertex_ids, slow.last.vertex_ids)
+    assert fast.cost == pytest.approx(slow.cost, rel=1e-12)
+    assert fast.cost < 0.5 * fast.costs[0]                      # it did optimise
+    # Converging early stops both at the same iteration.
+    loose = SMD(SMDSettings(step_tolerance=(1.0, 1.0), min_iterations=4))
+    early = loose.minimise(objective, truth, ALL_FREE, parts, sampler, np.random.default_rng(1), 30)
+    assert early.converged and early.iterations == 4
 
 
 def test_inside_weight_scales_the_gradient_of_samples_inside_the_hull(model: BodyModel) -> None:

@@ -50,8 +50,8 @@ def distance_rows(points: np.ndarray, jac: np.ndarray, voxels: np.ndarray, index
 
 
 @njit(cache=True)
-def evaluate_sample(params: np.ndarray, skeleton: np.ndarray, segment_params: np.ndarray,
-                    segment_param_count: np.ndarray, vertex_ids: np.ndarray,
+def evaluate_sample(params: np.ndarray, vertex_ids: np.ndarray, skeleton: np.ndarray,
+                    segment_params: np.ndarray, segment_param_count: np.ndarray,
                     skin_segments: np.ndarray, skin_weights: np.ndarray,
                     skin_local: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray,
                     cell_start: np.ndarray, order: np.ndarray, sorted_points: np.ndarray,

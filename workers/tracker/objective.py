@@ -245,24 +245,40 @@ class Objective:
         dist = np.empty(n)
         rows = np.empty((n, N_PARAMS))
         gradient = np.empty(N_PARAMS)
+        args = (p, ids, *self.kernel_arguments(), np.ones(n), points, jac, index, dist, rows,
+                gradient)
+        status, cost = _objective_kernels.evaluate_sample(*args)
+        self.raise_for_status(status, ids)
+        return Evaluation(float(cost), gradient, rows, dist, index, ids, points)
+
+    @property
+    def fused(self) -> bool:
+        """Whether :meth:`evaluate` runs as one kernel (``inside_weight`` 1), so that
+        :meth:`kernel_arguments` describe it."""
+        return self._normals is None
+
+    def kernel_arguments(self) -> tuple[Any, ...]:
+        """The model's and the grid's arrays in the order of
+        :func:`workers.tracker._objective_kernels.evaluate_sample` (after the
+        parameters and vertex ids), for kernels that evaluate this objective."""
         m, g = self.model, self.grid
         mode, vertex_class, compatible = 0, _NO_CLASSES, _NO_COMPATIBLE
         if self.colour is not None:
             mode, vertex_class, compatible = 2, self._vertex_class, self._compatible
-        status, cost = _objective_kernels.evaluate_sample(
-            p, m._skeleton, m._seg_params, m._seg_param_count, ids, m._segments, m._weights,
-            m._local, g._origin, g.cell_size, g._dims, g._cell_start, g._order, g._sorted,
-            g.voxels, mode, vertex_class, compatible, self.max_distance, _TINY_DISTANCE,
-            np.ones(n), points, jac, index, dist, rows, gradient)
+        return (m._skeleton, m._seg_params, m._seg_param_count, m._segments, m._weights,
+                m._local, g._origin, g.cell_size, g._dims, g._cell_start, g._order, g._sorted,
+                g.voxels, mode, vertex_class, compatible, self.max_distance, _TINY_DISTANCE)
+
+    def raise_for_status(self, status: int, ids: I64) -> None:
+        """The ValueError for a non-zero status of an evaluation kernel."""
         if status == 1:
             raise ValueError("params must be finite (metres and radians)")
         if status == 2:
-            raise ValueError(f"vertex_ids must lie in [0, {m.n_vertices}), got "
+            raise ValueError(f"vertex_ids must lie in [0, {self.model.n_vertices}), got "
                              f"{int(ids.min())}..{int(ids.max())}")
         if status == 3:
             raise ValueError("every sampled vertex needs a colour class in [0, "
                              f"{self._compatible.shape[1]})")
-        return Evaluation(float(cost), gradient, rows, dist, index, ids, points)
 
     def _weights(self, params: Any, ids: I64, points: F64, index: I64) -> F64:
         weights = np.ones(len(ids))

@@ -139,7 +139,9 @@ class StochasticSampler:
         """Samples drawn on ``part`` per call."""
         return int(self._runs[part][1].size)
 
-    def _plan(self, parts: tuple[str, ...]) -> tuple[I64, I64, I64]:
+    def plan(self, parts: tuple[str, ...]) -> tuple[I64, I64, I64]:
+        """The stratified runs of ``parts``: candidate ids (K,) and each run's start and
+        width (R,) into them; :meth:`draw` takes ``ids[start + floor(u * width)]``."""
         plan = self._plans.get(parts)
         if plan is None:
             ids: list[I64] = [np.zeros(0, np.int64)]
@@ -161,7 +163,7 @@ class StochasticSampler:
 
     def draw(self, rng: np.random.Generator, parts: Sequence[str]) -> I64:
         """One vertex per run of every part in ``parts``; (N,) int64."""
-        ids, lo, width = self._plan(tuple(parts))
+        ids, lo, width = self.plan(tuple(parts))
         # One uniform per run, scaled into the run (a single generator call).
         offsets = (rng.random(lo.size) * width).astype(np.int64)
         return ids[lo + np.minimum(offsets, width - 1)]
