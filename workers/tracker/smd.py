@@ -268,52 +268,39 @@ class SMD:
         ev: Evaluation | None = None
         it = 0
         recent: list[F64] = []
-        fused = s.lam == 0.0
         stepped = np.empty(sk.N_PARAMS)
         projected = np.empty(sk.N_PARAMS)
         for it in range(1, max_iterations + 1):
             ids = sampler.draw(rng, parts)
             ev = objective.evaluate(p, ids)
             costs.append(ev.cost)
-            if fused:
+            p = p.copy()
+            if s.lam == 0.0:
                 # Eqs. (2)-(6) with lambda = 0 in one kernel call, in place on p, a, v.
-                p = p.copy()
                 largest_t, largest_r = _smd_kernels.smd_step(
                     p, np.ascontiguousarray(ev.gradient, dtype=np.float64), freef, a, v,
                     self._mu, self._a_max, self._clip, self._max_change is not None, it > 1,
                     self._rotation, self._limits, FEASIBILITY_TOLERANCE, stepped, projected)
-                if s.average_last > 1:
-                    recent.append(p)
-                    del recent[:-s.average_last]
-                small = largest_t < s.step_tolerance[0] and largest_r < s.step_tolerance[1]
-                quiet = quiet + 1 if small else 0
-                if it >= s.min_iterations and quiet >= s.patience:
-                    converged = True
-                    break
-                continue
-            g = ev.gradient * freef
-            if it > 1:
-                a = a * np.maximum(0.5, 1.0 + self._mu * v * g)
-                np.minimum(a, self._a_max, out=a)
-            step = a * g
-            if self._max_change is not None:
-                np.clip(step, -self._max_change, self._max_change, out=step)
-            stepped = p - step
-            projected = constrain(stepped, self.limits)
-            gc = constrained_gradient(p, projected, a)
-            if s.lam > 0.0:
+            else:
+                g = ev.gradient * freef
+                if it > 1:
+                    a = np.minimum(a * np.maximum(0.5, 1.0 + self._mu * v * g), self._a_max)
+                step = a * g
+                if self._max_change is not None:
+                    np.clip(step, -self._max_change, self._max_change, out=step)
+                moved = constrain(p - step, self.limits)
+                gc = constrained_gradient(p, moved, a)
                 hv = gauss_newton_product(ev, v, s.residual_floor) * freef
                 v = s.lam * v + a * (gc - s.lam * hv)
-            else:
-                v = a * gc
-            delta = np.abs(projected - p)
-            p = projected
+                delta = np.abs(moved - p)
+                largest_t = float(delta[~self._rotation].max())
+                largest_r = float(delta[self._rotation].max())
+                p = moved
             if s.average_last > 1:
                 recent.append(p)
                 del recent[:-s.average_last]
-            small = (delta[~self._rotation].max() < s.step_tolerance[0]
-                     and delta[self._rotation].max() < s.step_tolerance[1])
-            quiet = quiet + 1 if small else 0
+            quiet = (quiet + 1 if largest_t < s.step_tolerance[0]
+                     and largest_r < s.step_tolerance[1] else 0)
             if it >= s.min_iterations and quiet >= s.patience:
                 converged = True
                 break
