@@ -292,6 +292,15 @@ class BodyModel:
         _kernels.skin(transforms, ids, self._segments, self._weights, self._local, out)
         return out
 
+    def skinning_arrays(self) -> tuple[F64, I64, I64, I64, F64, F64]:
+        """The arrays :func:`~workers.tracker._kernels.forward_kinematics` and
+        :func:`~workers.tracker._kernels.skin_jacobian` take, in the order of
+        :func:`~workers.tracker._objective_kernels.evaluate_sample`: the skeleton,
+        the segments' parameter table and counts, the skin segments, weights and
+        segment-local coordinates (read-only use)."""
+        return (self._skeleton, self._seg_params, self._seg_param_count, self._segments,
+                self._weights, self._local)
+
     def skin_with_jacobian(self, params: Any, vertex_ids: Any) -> tuple[F64, F64]:
         """Posed positions (N, 3) and their analytic Jacobian (N, 3, 24).
 

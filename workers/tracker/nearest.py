@@ -96,6 +96,13 @@ class VoxelGrid:
             _nearest_kernels.build_grid(points, lo, self.cell_size, dims, self._cell_start,
                                         self._order, self._sorted)
 
+    def search_arrays(self) -> tuple[F64, float, I64, I64, I64, F64, F64]:
+        """The grid as :func:`~workers.tracker._nearest_kernels.query_grid` takes it,
+        then the voxels: origin, cell size, cells per axis, cell starts, order,
+        sorted points, voxels (read-only use)."""
+        return (self._origin, self.cell_size, self._dims, self._cell_start, self._order,
+                self._sorted, self.voxels)
+
     @property
     def n_voxels(self) -> int:
         """Number of voxels in the grid."""

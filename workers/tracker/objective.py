@@ -261,13 +261,11 @@ class Objective:
         """The model's and the grid's arrays in the order of
         :func:`workers.tracker._objective_kernels.evaluate_sample` (after the
         parameters and vertex ids), for kernels that evaluate this objective."""
-        m, g = self.model, self.grid
         mode, vertex_class, compatible = 0, _NO_CLASSES, _NO_COMPATIBLE
         if self.colour is not None:
             mode, vertex_class, compatible = 2, self._vertex_class, self._compatible
-        return (m._skeleton, m._seg_params, m._seg_param_count, m._segments, m._weights,
-                m._local, g._origin, g.cell_size, g._dims, g._cell_start, g._order, g._sorted,
-                g.voxels, mode, vertex_class, compatible, self.max_distance, _TINY_DISTANCE)
+        return (*self.model.skinning_arrays(), *self.grid.search_arrays(), mode, vertex_class,
+                compatible, self.max_distance, _TINY_DISTANCE)
 
     def raise_for_status(self, status: int, ids: I64) -> None:
         """The ValueError for a non-zero status of an evaluation kernel."""
