@@ -632,7 +632,7 @@ def test_lead_stage_fits_every_part_from_the_prediction_before_the_torso(
     r = tracker.track(1, perfect_hull(model, truth[1]), VOXEL)
     assert not r.lost
     # lead (24 DOF, 7 iterations, from the prediction), torso (6), limbs (18), all (24).
-    assert [(n, it) for n, it, _ in calls[:4]] == [(24, 7), (6, 15), (18, 25), (24, 10)]
+    assert [(n, it) for n, it, _ in calls[:4]] == [(24, 7), (6, 15), (18, 25), (24, 20)]
     assert scaled[:4] == [True, False, False, True]       # the torso's steps scaled
     np.testing.assert_allclose(calls[0][2], truth[0])
     assert not np.allclose(calls[1][2], truth[0])

@@ -22,7 +22,7 @@ One frame (paper Fig. 9 and section 4.4)
 3. **Limbs and neck.** Then over the other 18 DOF with samples on every other
    part, at most ``limb_iterations`` iterations.
 4. **Everything.** Then over all 24 DOF with samples on every part, at most
-   ``final_iterations`` iterations (default 10), the torso's step sizes scaled
+   ``final_iterations`` iterations (default 20), the torso's step sizes scaled
    by ``final_torso_scale``. The torso stage alone leaves the torso's height
    and heading nearly free (a vertical tube), and the limb stage cannot move
    the torso, so without this stage the whole body drifts upwards (static
@@ -300,7 +300,7 @@ class TrackerSettings:
     torso_parts: tuple[str, ...] = TORSO_PARTS
     lead_iterations: int = 20
     limb_iterations: int = 25
-    final_iterations: int = 10
+    final_iterations: int = 20
     final_torso_scale: float | None = 0.5
     surface_offset: float = 0.5
     inside_weight: float = 1.0
