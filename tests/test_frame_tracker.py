@@ -133,7 +133,7 @@ def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_trut
         cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
         return ((cells + 0.5) * 0.02).astype(np.float32)
 
-    settings = PipelineSettings(refit_after=4, refit_bend=0.6,
+    settings = PipelineSettings(refit_after=4, refit_bend=0.6, refit_joints=("l_elbow", "r_elbow"),
                                 tracker=TrackerSettings(smoothing_width=1))
     ft = FrameTracker(settings, 0.02)
     start = spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims)
@@ -153,3 +153,37 @@ def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_trut
     assert out[ft.refit_frame - 1].dims == initial
     assert ft.initialisation.model is ft.model and ft.tracker is not None
     assert ft.tracker.model is ft.model and not out[-1].result.lost
+
+
+def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
+    from service.skeleton import spread_arms_params
+    from workers.tracker.model import BodyModel
+
+    subject = BodyModel()
+    surface = np.flatnonzero(subject.surface_mask)
+
+    def hull(params: np.ndarray) -> np.ndarray:
+        cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
+        return ((cells + 0.5) * 0.02).astype(np.float32)
+
+    # The default refit_joints: both elbows and both knees.
+    settings = PipelineSettings(refit_after=4, refit_bend=0.5,
+                                tracker=TrackerSettings(smoothing_width=1))
+    assert set(settings.refit_joints) == {"l_elbow", "r_elbow", "l_knee", "r_knee"}
+    ft = FrameTracker(settings, 0.02)
+    start = spread_arms_params((0.0, 0.0, 0.0), 0.5)
+    for frame in range(14):
+        p = start.copy()
+        p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)       # elbows bend from frame 2
+        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 0.8)        # knees from frame 8
+        ft.push(frame, frame, hull(p))
+        if frame < 10:
+            # Frame 9 is the first with the knees at 0.4 rad < refit_bend: still waiting.
+            assert ft.refit is None, frame
+    assert ft.refit is not None and ft.refit_frame is not None and ft.refit_frame >= 10
+    with pytest.raises(ValueError, match="refit_joints"):
+        PipelineSettings(refit_joints=("l_wrist",))
+    with pytest.raises(ValueError, match="refit_joints"):
+        PipelineSettings(refit_joints=())
+    with pytest.raises(ValueError, match="non-negative"):
+        PipelineSettings(refit_bend=-0.1)

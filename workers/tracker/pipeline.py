@@ -22,9 +22,9 @@ or sockets: :class:`TakePipeline` feeds it the hulls it reconstructs, the live
 service's tracker process (:mod:`workers.tracker.process`) the hulls it receives,
 so ``replay`` gives the poses of ``track``.
 
-With ``PipelineSettings.refit_after`` > 0 the body shape is refitted once over the
-initialisation frame and the frames where the elbows bent most (off by default; see
-:class:`FrameTracker`).
+With ``PipelineSettings.refit_after`` > 0 (30 by default) the body shape is refitted
+once over the initialisation frame and the frames where the elbows and knees bent most
+(see :class:`FrameTracker`).
 
 Live, the initialisation (seconds) can run on a background thread
 (``FrameTracker(..., background_init=True)``): the frames that arrive meanwhile come
@@ -63,8 +63,9 @@ from workers.tracker.model import BodyModel
 from workers.tracker.objective import Objective
 from workers.tracker.tracker import FrameResult, Tracker, TrackerSettings, TrajectorySmoother
 
-#: The elbow parameters whose most bent frames the shape refit uses (name, index in params).
-REFIT_JOINTS: tuple[tuple[str, int], ...] = (("l_elbow", 20), ("r_elbow", 21))
+#: The hinges whose most bent frames the shape refit may use (``PipelineSettings.refit_joints``),
+#: by name: their index in ``params``.
+REFIT_JOINTS: dict[str, int] = {"l_elbow": 20, "r_elbow": 21, "l_knee": 22, "r_knee": 23}
 
 #: A shape refit that changes no segment length by this fraction is not taken up (a new
 #: model restarts the tracker's samplers for nothing).
@@ -107,10 +108,15 @@ class PipelineSettings:
     refit_after : int
         Tracked frames after the initialisation from which the body shape is refitted
         once over several stored frames (:func:`workers.tracker.init.refit_body`): the
-        initialisation frame and the frames where each elbow bent most, once both bent
-        at least ``refit_bend`` radians; 0 = never. Needs ``refine_shape``.
+        initialisation frame and the frames where each hinge of ``refit_joints`` bent
+        most, once every one of them bent at least ``refit_bend`` radians; 0 = never.
+        Needs ``refine_shape``. What the spread pose cannot show, where the elbows and
+        knees lie along straight limbs (and with them the hip height), a bend does.
     refit_bend : float
-        Elbow bend (radians) a stored frame must show before the refit runs.
+        Bend (radians) each hinge's stored frame must show before the refit runs.
+    refit_joints : tuple of str
+        The hinges whose most bent frames the refit uses: of ``l_elbow``, ``r_elbow``,
+        ``l_knee``, ``r_knee``.
     """
 
     resolution: int = 128
@@ -130,8 +136,18 @@ class PipelineSettings:
     init_frames: int = 60
     reinit_after: int = 5
     refine_shape: bool = True
-    refit_after: int = 0
-    refit_bend: float = 0.5
+    refit_after: int = 30
+    refit_bend: float = 0.3
+    refit_joints: tuple[str, ...] = ("l_elbow", "r_elbow", "l_knee", "r_knee")
+
+    def __post_init__(self) -> None:
+        unknown = set(self.refit_joints) - set(REFIT_JOINTS)
+        if unknown or not self.refit_joints:
+            raise ValueError(f"refit_joints must name some of {sorted(REFIT_JOINTS)}, got "
+                             f"{list(self.refit_joints)}")
+        if self.refit_after < 0 or not self.refit_bend >= 0.0:
+            raise ValueError(f"refit_after and refit_bend must be non-negative, got "
+                             f"{self.refit_after} and {self.refit_bend}")
 
 
 @dataclass(frozen=True)
@@ -212,13 +228,15 @@ class FrameTracker:
         attempts are the same computation as in the foreground (same generator, nothing
         else draws from it meanwhile), but which hulls they see depends on timing.
     on_init_thread : callable, optional
-        Called first on each background thread (e.g. to lower its scheduling priority).
+        Called first on each background thread, the initialisation's and the shape
+        refit's (e.g. to lower its scheduling priority).
 
     Notes
     -----
     The shape refit (``settings.refit_after``): while tracking, the hull and pose of the
-    frame where each elbow bent most are kept (with the initialisation frame's); once
-    ``refit_after`` frames were tracked and both elbows bent ``refit_bend``, the lengths
+    frame where each hinge of ``settings.refit_joints`` bent most are kept (with the
+    initialisation frame's); once ``refit_after`` frames were tracked and every one of
+    them bent ``refit_bend``, the lengths
     and girths are refitted over those frames (:func:`workers.tracker.init.refit_body`,
     each frame's pose refined too), the full model is rebuilt and the tracker goes on with
     it from its current pose (colour clusters kept). It runs once, on the caller's thread
@@ -374,12 +392,12 @@ class FrameTracker:
             return
         self._tracked_since_init += 1
         kept: np.ndarray | None = None  # one copy when a frame is kept for both elbows
-        for name, index in REFIT_JOINTS:
-            bend = float(params[index])
+        for name in s.refit_joints:
+            bend = float(params[REFIT_JOINTS[name]])
             if name not in self._refit_store or bend > self._refit_store[name][0]:
                 kept = np.array(voxels, copy=True) if kept is None else kept
                 self._refit_store[name] = (bend, kept, params.copy())
-        bends = [self._refit_store[name][0] for name, _ in REFIT_JOINTS]
+        bends = [self._refit_store[name][0] for name in s.refit_joints]
         if (self._tracked_since_init >= s.refit_after and min(bends) >= s.refit_bend
                 and "init" in self._refit_store):
             self._start_refit()
@@ -395,6 +413,8 @@ class FrameTracker:
         self._refit_state = "running"
 
         def run() -> None:
+            if self.background_init and self.on_init_thread is not None:
+                self.on_init_thread()  # live: below the tracking loop, as the initialisation
             t0 = time.perf_counter()
             output: tuple[FramesFit, BodyModel] | BaseException
             try:
