@@ -56,9 +56,9 @@ Several-frame refit
 :func:`fit_shape_frames` refits the shape over several frames (each frame's pose
 refined too), :func:`refit_body` from several elbow positions along the arm
 (:data:`ARM_SPLITS`): bent elbows show where the elbow lies, the spread pose does
-not. ``FrameTracker`` runs it once when ``PipelineSettings.refit_after`` > 0 (30
-frames by default since session 5, over the frames where the elbows and the knees
-bent most). See docs/initialisation.md for the measurements.
+not. ``FrameTracker`` runs it once when ``PipelineSettings.refit_after`` > 0 (off by
+default: measured on tracked takes, it helps the 8-camera clips and hurts
+``walk_circle`` with 4 cameras). See docs/initialisation.md for the measurements.
 """
 
 from __future__ import annotations

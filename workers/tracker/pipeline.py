@@ -22,9 +22,10 @@ or sockets: :class:`TakePipeline` feeds it the hulls it reconstructs, the live
 service's tracker process (:mod:`workers.tracker.process`) the hulls it receives,
 so ``replay`` gives the poses of ``track``.
 
-With ``PipelineSettings.refit_after`` > 0 (30 by default) the body shape is refitted
-once over the initialisation frame and the frames where the elbows and knees bent most
-(see :class:`FrameTracker`).
+With ``PipelineSettings.refit_after`` > 0 the body shape is refitted once over the
+initialisation frame and the frames where the elbows and knees bent most (off by
+default: it helps the 8-camera clips but loses legs on ``walk_circle`` with 4 cameras;
+docs/initialisation.md, 3b; see :class:`FrameTracker`).
 
 Live, the initialisation (seconds) can run on a background thread
 (``FrameTracker(..., background_init=True)``): the frames that arrive meanwhile come
@@ -136,7 +137,7 @@ class PipelineSettings:
     init_frames: int = 60
     reinit_after: int = 5
     refine_shape: bool = True
-    refit_after: int = 30
+    refit_after: int = 0
     refit_bend: float = 0.3
     refit_joints: tuple[str, ...] = ("l_elbow", "r_elbow", "l_knee", "r_knee")
 
