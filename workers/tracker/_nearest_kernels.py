@@ -155,9 +155,10 @@ def query_grid(queries: np.ndarray, origin: np.ndarray, cell: float, dims: np.nd
                                 base + iz, qx, qy, qz, cell_start, order, sorted_points, mode,
                                 mask, compatible, cls, best_d2, best_idx)
                     else:
-                        # Inside the shell's x-y extent only the two z faces are new.
+                        # Inside the shell's x-y extent only the two z faces are new
+                        # (k >= 1 here: at k = 0 the one column is an x edge).
                         for iz in (cz - k, cz + k):
-                            if iz < 0 or iz > nz - 1 or (k == 0 and iz != cz - k):
+                            if iz < 0 or iz > nz - 1:
                                 continue
                             gz = _axis_gap(qz, origin[2] + iz * cell, cell)
                             if gxy2 + gz * gz > best_d2 + slack:
