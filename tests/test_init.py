@@ -409,6 +409,10 @@ def test_several_frame_refit_moves_the_elbow_towards_the_truth() -> None:
     # The reach the spread pose measured is kept.
     got = fit.dims.upper_arm + fit.dims.forearm + fit.dims.hand
     assert got == pytest.approx(reach, rel=0.03)
+    # A split must win by split_margin: with an unreachable margin the first one stays.
+    kept = refit_body(table, shape, poses, hulls, VOXEL, start_iterations=3, iterations=4,
+                      splits=(1.0, 1.2), split_margin=0.99)
+    assert abs(kept.dims.upper_arm - table.upper_arm) < abs(kept.dims.upper_arm - dims.upper_arm)
 
 
 def test_several_frame_refit_keeps_a_table_subject() -> None:

@@ -977,12 +977,18 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
 #: wrist lies between the elbow and the finger tips (the CMU "hands", a BVH end
 #: site, are 3.8 cm long; measured, starts with short hands were not preferred).
 ARM_SPLITS: tuple[float, ...] = (1.0, 1.1, 1.2, 0.9)
+#: How much lower (a fraction) a split's data cost must be to replace the one before
+#: (:func:`refit_body`). With 4 cameras and elbows bent 0.3-0.45 rad the splits'
+#: costs lie within 0.3 % of each other (``walk_circle``: x1.2 won by 0.24 %, the
+#: true split is x1.0), so a smaller margin follows the hull's noise.
+ARM_SPLIT_MARGIN = 0.01
 
 
 def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                hulls: Sequence[Any], voxel_size: float, start_iterations: int = 4,
                iterations: int = 8, splits: Sequence[float] = ARM_SPLITS,
-               reach_sd: float | None = 0.02) -> FramesFit:
+               reach_sd: float | None = 0.02,
+               split_margin: float = ARM_SPLIT_MARGIN) -> FramesFit:
     """:func:`fit_shape_frames` from several elbow positions; the lowest data cost wins.
 
     Every start of :data:`ARM_SPLITS` (upper-arm factors on ``dims``, the forearm
@@ -1002,6 +1008,9 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
         Upper-arm factors to start from.
     reach_sd : float, optional
         The reach prior of :func:`fit_shape_frames` (relative sd, around ``dims``' reach).
+    split_margin : float
+        A later split replaces the best so far only when its data cost is lower by
+        this fraction.
 
     Returns
     -------
@@ -1021,8 +1030,8 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                                reach_sd=reach_sd)
         if base is None:
             base = fit
-        # A small margin: the fit is not exact, and a tie keeps the earlier split.
-        if best is None or fit.data_cost < best.data_cost * (1.0 - 1e-3):
+        # A margin: the fit is not exact, and a tie keeps the earlier split.
+        if best is None or fit.data_cost < best.data_cost * (1.0 - split_margin):
             best = fit
     if best is None or base is None:
         raise ValueError("no arm split is feasible for these dimensions")
