@@ -392,7 +392,7 @@ class FrameTracker:
         if self._refit_state != "waiting" or s.refit_after <= 0 or not s.refine_shape:
             return
         self._tracked_since_init += 1
-        kept: np.ndarray | None = None  # one copy when a frame is kept for both elbows
+        kept: np.ndarray | None = None  # one copy when a frame is kept for several hinges
         for name in s.refit_joints:
             bend = float(params[REFIT_JOINTS[name]])
             if name not in self._refit_store or bend > self._refit_store[name][0]:
