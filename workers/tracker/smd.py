@@ -255,11 +255,11 @@ class SMD:
             raise ValueError(f"max_iterations must be at least 1, got {max_iterations}")
         s = self.settings
         p = constrain(params, self.limits)
+        freef = np.asarray(free, dtype=bool).astype(np.float64)
         if (s.lam == 0.0 and isinstance(objective, Objective) and objective.fused
                 and isinstance(sampler, StochasticSampler)):
-            return self._minimise_stage(objective, p, free, tuple(parts), sampler, rng,
+            return self._minimise_stage(objective, p, freef, tuple(parts), sampler, rng,
                                         max_iterations)
-        freef = np.asarray(free, dtype=bool).astype(np.float64)
         a = self._a0 * freef
         v = np.zeros(sk.N_PARAMS)
         costs: list[float] = []
@@ -310,23 +310,25 @@ class SMD:
         final = objective.evaluate(p, ev.vertex_ids)
         return OptimiseResult(p, final.cost, final.coverage, it, converged, costs, final)
 
-    def _minimise_stage(self, objective: Objective, p: F64, free: B, parts: tuple[str, ...],
-                        sampler: StochasticSampler, rng: np.random.Generator,
-                        max_iterations: int) -> OptimiseResult:
-        """:meth:`minimise` as one kernel call (the same draws, steps and result)."""
+    def _minimise_stage(self, objective: Objective, p: F64, freef: F64,
+                        parts: tuple[str, ...], sampler: StochasticSampler,
+                        rng: np.random.Generator, max_iterations: int) -> OptimiseResult:
+        """:meth:`minimise` as one kernel call (the same draws, steps and result).
+
+        ``p`` (24,), the feasible start, is overwritten with the result; ``freef``
+        (24,) is 1.0 for the free parameters.
+        """
         s = self.settings
         plan_ids, plan_lo, plan_width = sampler.plan(parts)
         if plan_lo.size == 0:
             raise ValueError(f"no samples on the parts {parts}")
-        p = p.copy()
         costs = np.empty(max_iterations)
         last_ids = np.empty(plan_lo.size, dtype=np.int64)
-        args = (p, np.asarray(free, dtype=bool).astype(np.float64), plan_ids, plan_lo,
-                plan_width, rng, max_iterations, self._a0, self._mu, self._a_max, self._clip,
-                self._max_change is not None, self._rotation, self._limits,
-                FEASIBILITY_TOLERANCE, s.step_tolerance[0], s.step_tolerance[1], s.patience,
-                s.min_iterations, s.average_last, *objective.kernel_arguments(), costs,
-                last_ids)
+        args = (p, freef, plan_ids, plan_lo, plan_width, rng, max_iterations, self._a0,
+                self._mu, self._a_max, self._clip, self._max_change is not None,
+                self._rotation, self._limits, FEASIBILITY_TOLERANCE, s.step_tolerance[0],
+                s.step_tolerance[1], s.patience, s.min_iterations, s.average_last,
+                *objective.kernel_arguments(), costs, last_ids)
         status, iterations, converged = _smd_kernels.smd_stage(*args)
         objective.raise_for_status(status, last_ids)
         final = objective.evaluate(p, last_ids)
