@@ -170,20 +170,30 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     settings = PipelineSettings(refit_after=4, refit_bend=0.5,
                                 tracker=TrackerSettings(smoothing_width=1))
     assert set(settings.refit_joints) == {"l_elbow", "r_elbow", "l_knee", "r_knee"}
-    ft = FrameTracker(settings, 0.02)
+    ft = FrameTracker(settings, 0.02, n_cameras=8)
+    # A 4-camera rig is below refit_min_cameras (6): the same frames never refit it.
+    four = FrameTracker(settings, 0.02, n_cameras=4)
+    assert settings.refit_min_cameras == 6 and ft.refit_enabled and not four.refit_enabled
     start = spread_arms_params((0.0, 0.0, 0.0), 0.5)
     for frame in range(14):
         p = start.copy()
         p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)       # elbows bend from frame 2
         p[22] = p[23] = min(0.2 * max(frame - 7, 0), 0.8)        # knees from frame 8
         ft.push(frame, frame, hull(p))
+        four.push(frame, frame, hull(p))
         if frame < 10:
             # Frame 9 is the first with the knees at 0.4 rad < refit_bend: still waiting.
             assert ft.refit is None, frame
     assert ft.refit is not None and ft.refit_frame is not None and ft.refit_frame >= 10
+    assert four.refit is None and four.tracker is not None and four.tracker.model is four.model
+    assert four.model is not None and four.model.dims != ft.model.dims
     with pytest.raises(ValueError, match="refit_joints"):
         PipelineSettings(refit_joints=("l_wrist",))
     with pytest.raises(ValueError, match="refit_joints"):
         PipelineSettings(refit_joints=())
     with pytest.raises(ValueError, match="non-negative"):
         PipelineSettings(refit_bend=-0.1)
+    with pytest.raises(ValueError, match="refit_min_cameras"):
+        PipelineSettings(refit_min_cameras=-1)
+    with pytest.raises(ValueError, match="n_cameras"):
+        FrameTracker(settings, 0.02, n_cameras=0)

@@ -118,6 +118,11 @@ class PipelineSettings:
     refit_joints : tuple of str
         The hinges whose most bent frames the refit uses: of ``l_elbow``, ``r_elbow``,
         ``l_knee``, ``r_knee``.
+    refit_min_cameras : int
+        The refit runs only for rigs of at least this many cameras (when the caller
+        says how many: ``FrameTracker(n_cameras=...)``; :class:`TakePipeline` and the
+        service do). With 4 cameras the hull's ghost volume lets a bent frame's wrong
+        pose choose the lengths (docs/initialisation.md, 3b); 0 = any rig.
     """
 
     resolution: int = 128
@@ -137,18 +142,22 @@ class PipelineSettings:
     init_frames: int = 60
     reinit_after: int = 5
     refine_shape: bool = True
-    refit_after: int = 0
+    # On for rigs of 8 cameras (seeds 0-3: the clips' means 0.8-1.1 mm lower, every worst
+    # frame under 150 mm), not for 4: walk_circle lost a leg on 2 of 4 seeds.
+    refit_after: int = 30
     refit_bend: float = 0.3
     refit_joints: tuple[str, ...] = ("l_elbow", "r_elbow", "l_knee", "r_knee")
+    refit_min_cameras: int = 6
 
     def __post_init__(self) -> None:
         unknown = set(self.refit_joints) - set(REFIT_JOINTS)
         if unknown or not self.refit_joints:
             raise ValueError(f"refit_joints must name some of {sorted(REFIT_JOINTS)}, got "
                              f"{list(self.refit_joints)}")
-        if self.refit_after < 0 or not self.refit_bend >= 0.0:
-            raise ValueError(f"refit_after and refit_bend must be non-negative, got "
-                             f"{self.refit_after} and {self.refit_bend}")
+        if self.refit_after < 0 or not self.refit_bend >= 0.0 or self.refit_min_cameras < 0:
+            raise ValueError(f"refit_after, refit_bend and refit_min_cameras must be "
+                             f"non-negative, got {self.refit_after}, {self.refit_bend} and "
+                             f"{self.refit_min_cameras}")
 
 
 @dataclass(frozen=True)
@@ -214,7 +223,7 @@ class FrameTracker:
     ----------
     settings : PipelineSettings
         Only the tracking part is used (``tracker``, ``colour_settings``, ``seed``,
-        ``init_frames``, ``reinit_after``, ``refine_shape``).
+        ``init_frames``, ``reinit_after``, ``refine_shape``, the ``refit_*`` fields).
     voxel_size : float
         Edge of a hull voxel, metres.
     on_no_spread : callable, optional
@@ -231,6 +240,9 @@ class FrameTracker:
     on_init_thread : callable, optional
         Called first on each background thread, the initialisation's and the shape
         refit's (e.g. to lower its scheduling priority).
+    n_cameras : int, optional
+        Cameras of the rig the hulls come from; the shape refit needs at least
+        ``settings.refit_min_cameras`` (None: not checked).
 
     Notes
     -----
@@ -249,8 +261,16 @@ class FrameTracker:
     def __init__(self, settings: PipelineSettings, voxel_size: float,
                  on_no_spread: Callable[[str], None] | None = None,
                  background_init: bool = False,
-                 on_init_thread: Callable[[], None] | None = None) -> None:
+                 on_init_thread: Callable[[], None] | None = None,
+                 n_cameras: int | None = None) -> None:
         self.settings = settings
+        if n_cameras is not None and n_cameras < 1:
+            raise ValueError(f"n_cameras must be a positive number of cameras, got {n_cameras}")
+        #: Whether the shape refit may run: ``refit_after`` > 0, ``refine_shape`` and a
+        #: rig of at least ``refit_min_cameras`` (not checked when ``n_cameras`` is None).
+        self.refit_enabled = (settings.refit_after > 0 and settings.refine_shape
+                              and (n_cameras is None
+                                   or n_cameras >= settings.refit_min_cameras))
         self.voxel_size = float(voxel_size)
         self.on_no_spread = on_no_spread
         self.background_init = background_init
@@ -389,7 +409,7 @@ class FrameTracker:
     def _observe(self, frame: int, voxels: np.ndarray, params: np.ndarray) -> None:
         """Keep the frames the shape refit needs; start it when they are there."""
         s = self.settings
-        if self._refit_state != "waiting" or s.refit_after <= 0 or not s.refine_shape:
+        if self._refit_state != "waiting" or not self.refit_enabled:
             return
         self._tracked_since_init += 1
         kept: np.ndarray | None = None  # one copy when a frame is kept for several hinges
@@ -626,7 +646,7 @@ class TakePipeline:
                                               min_views=hull_min_views(s.min_views,
                                                                        len(take.rig)))
         self.texturer = SurfaceTexturer(take.rig, self.grid) if s.colour else None
-        self.frames = FrameTracker(s, self.voxel_size)
+        self.frames = FrameTracker(s, self.voxel_size, n_cameras=len(take.rig))
 
     @property
     def model(self) -> BodyModel | None:

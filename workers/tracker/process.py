@@ -172,9 +172,13 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                     rt.heartbeat.beat("done")
                     continue
                 if stream is None:
+                    # The rig's size: the cameras this hull used and those it missed.
+                    rig_size = (len(msg.header.get("cameras", []))
+                                + len(msg.header.get("missing", [])))
                     stream = FrameTracker(settings, float(msg.header["voxel_size"]), no_spread,
                                           background_init=live,
-                                          on_init_thread=lower_thread_priority)
+                                          on_init_thread=lower_thread_priority,
+                                          n_cameras=rig_size or None)
                 received_ns = time.time_ns()
                 t0 = time.perf_counter()
                 c0 = time.thread_time()
