@@ -371,6 +371,75 @@ def test_tip_anchor_measures_the_shortfall_and_its_gradient() -> None:
     assert gradient[0] == pytest.approx(0.1 * (0.07 - 0.01), abs=1e-6)
 
 
+# -- the floor anchor ------------------------------------------------------------------------------
+
+def _lowest(ini: object) -> float:
+    model, params = ini.model, ini.params  # type: ignore[attr-defined]
+    return float(model.skin(params)[:, 2].min())
+
+
+def test_the_floor_anchor_puts_the_feet_on_the_floor(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A 1.55 m subject with shanks 8 % longer than the table's, standing on z = 0: the
+    # hull's lowest voxel centres lie half a voxel above the floor, and without the anchor
+    # the soles' pairs lifted the feet 18 mm, shortened the shanks and put the ankles
+    # 22 mm off (measured: with it -0.2 mm, shank 0.413 m for the true 0.412, ankles 7 mm).
+    table = dimensions_for_height(1.55)
+    dims = replace(table, shank=table.shank * 1.08)
+    truth = sk.spread_arms_params((0.2, -0.1, 0.0), 0.3, dims=dims)
+    hull = voxelised_synthetic_body(dims, truth)
+    assert hull[:, 2].min() == pytest.approx(VOXEL / 2)
+    on = initialise(hull, VOXEL, np.random.default_rng(0))
+    # A hull that does not stand on the world's floor gets no anchor.
+    lifted = initialise(hull + np.array([0.0, 0.0, 0.3]), VOXEL, np.random.default_rng(0))
+    monkeypatch.setattr(init_module, "FLOOR_WEIGHT", 0.0)
+    off = initialise(hull, VOXEL, np.random.default_rng(0))
+    assert abs(_lowest(on)) < 0.003 < 0.01 < _lowest(off)
+    assert _lowest(lifted) == pytest.approx(_lowest(off) + 0.3, abs=0.005)
+    ankles = [sk.LIMB_JOINTS.index(j) for j in ("l_ankle", "r_ankle")]
+    err_on = limb_error(on.model, on.params, BodyModel(dims), truth)
+    err_off = limb_error(off.model, off.params, BodyModel(dims), truth)
+    assert err_on[ankles].max() < min(0.012, 0.5 * err_off[ankles].min())
+    assert abs(on.model.dims.shank - dims.shank) < 0.5 * abs(off.model.dims.shank - dims.shank)
+    assert err_on.mean() < err_off.mean()
+
+
+def test_floor_anchor_measures_the_feet_and_its_gradient() -> None:
+    dims = dimensions_for_height(1.7)
+    lin = _LinearShape(dims, BodyShape.for_dimensions(dims))
+    params = sk.spread_arms_params((0.1, 0.2, 0.0), 0.0, dims=dims)
+    params[2] += 0.02  # the feet 2 cm above the floor
+    theta = np.ones(len(lin.names))
+    x, _ = lin.vertices(params, theta)
+    surface = np.flatnonzero(lin.model.surface_mask)
+    from scipy.spatial import cKDTree
+
+    hull = x[surface]
+    tree = cKDTree(hull)
+    heights = [x[ids, 2].min() for ids in lin.foot_ids]
+    # Weight 0 keeps the anchor's sole rule, so the difference is the anchor alone.
+    zero = _data_terms(lin, surface, hull, tree, 0.0, params, theta, True, floor=(0.0, 0.0))
+    on = _data_terms(lin, surface, hull, tree, 0.0, params, theta, True, floor=(0.3, 0.0))
+    assert on[0] - zero[0] == pytest.approx(0.3 * sum(h * h for h in heights), rel=1e-9)
+    assert on[2] is not None and zero[2] is not None
+    gradient = on[2] - zero[2]
+    # A vertical translation lifts both feet one for one (the Gauss-Newton half-gradient).
+    assert gradient[2] == pytest.approx(0.3 * sum(heights), rel=1e-6)
+    np.testing.assert_allclose(gradient[:2], 0.0, atol=1e-9)
+    # The soles' pairs are dropped: on the model's own surface they cost nothing anyway,
+    # so the data terms agree; shifted down 3 cm the sole voxels only cost without the rule.
+    plain = _data_terms(lin, surface, hull, tree, 0.0, params, theta, False)
+    assert zero[0] == pytest.approx(plain[0], abs=1e-9)
+    normals = init_module.vertex_normals(x, lin.model.faces)[surface]
+    soles = lin.foot_mask[surface] & (normals[:, 2] < -0.5)
+    moved = hull.copy()
+    moved[soles, 2] -= 0.03
+    tree_m = cKDTree(moved)
+    with_rule = _data_terms(lin, surface, moved, tree_m, 0.0, params, theta, False,
+                            floor=(0.0, 0.0))[0]
+    without = _data_terms(lin, surface, moved, tree_m, 0.0, params, theta, False)[0]
+    assert with_rule < 0.5 * without
+
+
 def _bent_elbows(dims: sk.BodyDimensions, bend: float) -> np.ndarray:
     """The spread pose with both elbows bent ``bend`` radians and the knees a little."""
     p = sk.spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims)

@@ -46,7 +46,8 @@ to the hull together with the pose (:func:`fit_body`, :func:`fit_shape`:
 Levenberg-Marquardt on a coarse mesh linear in the shape factors, a symmetric
 model-to-hull and hull-to-model cost, a finger-tip anchor that keeps the arms
 from retracting behind the hull's finger tips, hull voxels far outside the model
-between its legs ignored as possible ghosts, several starts); the full mesh
+between its legs ignored as possible ghosts, a floor anchor that stands the feet on
+the world's floor (z = 0) where the hull does, several starts); the full mesh
 is built once with the result. With ``shape=False`` the table-scaled model's pose is
 refined by SMD (``refine_rounds`` rounds of torso then limbs) for each heading
 candidate.
@@ -56,9 +57,10 @@ Several-frame refit
 :func:`fit_shape_frames` refits the shape over several frames (each frame's pose
 refined too), :func:`refit_body` from several elbow positions along the arm
 (:data:`ARM_SPLITS`): bent elbows show where the elbow lies, the spread pose does
-not. ``FrameTracker`` runs it once when ``PipelineSettings.refit_after`` > 0 (off by
-default: measured on tracked takes, it helps the 8-camera clips and hurts
-``walk_circle`` with 4 cameras). See docs/initialisation.md for the measurements.
+not. ``FrameTracker`` runs it once when ``PipelineSettings.refit_after`` > 0 and the
+rig has at least ``refit_min_cameras`` (6) cameras: measured on tracked takes, it
+helps the 8-camera clips and hurts ``walk_circle`` with 4 cameras. See
+docs/initialisation.md for the measurements.
 """
 
 from __future__ import annotations
@@ -367,6 +369,12 @@ class _LinearShape:
         names = self.model.part_names
         self.hand_mask = np.isin(self.model.part_of_vertex,
                                  [names.index("l_hand"), names.index("r_hand")])
+        self.foot_mask = np.isin(self.model.part_of_vertex,
+                                 [names.index("l_foot"), names.index("r_foot")])
+        surface = self.model.surface_mask
+        self.foot_ids = tuple(np.flatnonzero((self.model.part_of_vertex
+                                              == names.index(f"{side}_foot")) & surface)
+                              for side in ("l", "r"))
 
     def shape_of(self, theta: F64) -> tuple[sk.BodyDimensions, BodyShape]:
         changes: dict[str, float] = {}
@@ -409,6 +417,11 @@ HAND_MODEL_WEIGHT = 0.25
 #: hips, 3-7 cm down. None turns the rule off.
 CROTCH_GHOST_MARGIN: float | None = 0.02
 CROTCH_GHOST_WEIGHT = 0.0
+#: World height of the floor (DESIGN section 2: Z up, floor at z = 0), metres.
+FLOOR_Z = 0.0
+#: Weight of :func:`fit_shape`'s floor anchor: each foot's lowest model vertex at
+#: the floor, the squared height (metres) times this; 0 turns it off.
+FLOOR_WEIGHT = 0.3
 
 
 def _finger_tips(model: BodyModel) -> tuple[int, int]:
@@ -490,7 +503,7 @@ def _between_legs(points: F64, joints: dict[str, F64]) -> NDArray[np.bool_]:
 def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offset: float,
                 p: F64, theta: F64, with_jacobian: bool, anchor: _TipAnchor | None = None,
                 area_weighted: bool = False, hand_weight: float = 1.0,
-                crotch_margin: float | None = None
+                crotch_margin: float | None = None, floor: tuple[float, float] | None = None
                 ) -> tuple[float, F64 | None, F64 | None]:
     """The symmetric hull cost of one frame (see :func:`fit_shape`), without the prior.
 
@@ -502,7 +515,8 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     defaults are :func:`fit_shape_frames`' unweighted cost). ``crotch_margin``
     (metres) weights the pairs whose hull voxel lies between the model's legs and
     more than that far outside its offset surface (possible ghost volume) by
-    ``CROTCH_GHOST_WEIGHT``; None: no such rule.
+    ``CROTCH_GHOST_WEIGHT``; None: no such rule. ``floor`` = (weight, height) adds
+    the floor anchor (:func:`fit_shape`) and drops the pairs of the model's soles.
     """
     from scipy.spatial import cKDTree
 
@@ -525,6 +539,12 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     up_b = (n[k_b, 2] > 0.5) & (np.einsum("ij,ij->i", -r_b, n[k_b]) > 0.0)
     ghost_a = np.zeros(len(r_a), dtype=bool)
     ghost_b = np.zeros(len(r_b), dtype=bool)
+    if floor is not None:
+        # The hull ends at the floor (the grid's bottom layer), not half a voxel out:
+        # the soles' pairs would lift the feet; the floor anchor stands for them.
+        sole = lin.foot_mask[surface] & (n[:, 2] < -0.5)
+        up_a |= sole[ok_a]
+        up_b |= sole[k_b]
     with_anchor = anchor is not None and anchor.weight > 0.0
     pose = (sk.forward_kinematics(p, lin.shape_of(theta)[0])
             if crotch_margin is not None or with_anchor else None)
@@ -566,6 +586,17 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
         assert anchor is not None and pose is not None
         tip_ids, tip_dirs, tip_res = _tip_residuals(lin, hull, hull_tree, pose, x_all, anchor)
         cost += anchor.weight * float(tip_res @ tip_res)
+    tip_w = np.full(len(tip_ids), anchor.weight if anchor is not None else 0.0)
+    if floor is not None:
+        # Each foot's lowest vertex (the true surface: no offset) at the floor.
+        feet = [lin.foot_ids[0][np.argmin(x_all[lin.foot_ids[0], 2])],
+                lin.foot_ids[1][np.argmin(x_all[lin.foot_ids[1], 2])]]
+        heights = x_all[feet, 2] - floor[1]
+        cost += floor[0] * float(heights @ heights)
+        tip_ids = [*tip_ids, *(int(f) for f in feet)]
+        tip_dirs = np.concatenate([tip_dirs, np.tile([0.0, 0.0, 1.0], (2, 1))])
+        tip_res = np.concatenate([tip_res, heights])
+        tip_w = np.concatenate([tip_w, [floor[0], floor[0]]])
     if not with_jacobian:
         return cost, None, None
     assert jac_pose is not None
@@ -591,11 +622,11 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     Jw = (J * np.sqrt(w_sum)[:, None, None]).reshape(-1, n_all)
     A = np.einsum("na,nb->ab", Jw, Jw)
     g = np.einsum("nia,ni->a", J, wr_sum)
-    if tip_ids and anchor is not None:
-        # The target is held fixed: d(residual) = u . d(tip).
+    if tip_ids:
+        # The targets are held fixed: d(residual) = u . d(vertex).
         j_tip = np.einsum("ni,nia->na", tip_dirs, J_tip)
-        A += anchor.weight * np.einsum("na,nb->ab", j_tip, j_tip)
-        g += anchor.weight * np.einsum("na,n->a", j_tip, tip_res)
+        A += np.einsum("n,na,nb->ab", tip_w, j_tip, j_tip)
+        g += np.einsum("n,na,n->a", tip_w, j_tip, tip_res)
     return cost, A, g
 
 
@@ -638,7 +669,8 @@ def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: flo
               iterations: int = 25, outside_offset: float | None = None,
               linear: _LinearShape | None = None, prior_scale: float = 0.003,
               factors: dict[str, float] | None = None, tip_weight: float | None = None,
-              area_weighted: bool | None = None) -> ShapeFit:
+              area_weighted: bool | None = None, floor: float | None = None,
+              floor_weight: float | None = None) -> ShapeFit:
     """Fit the pose and the body shape to one hull by Levenberg-Marquardt.
 
     Fits the 24 pose parameters and the shape factors of :data:`FIT_LENGTHS` and
@@ -688,6 +720,13 @@ def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: flo
     ``CROTCH_GHOST_WEIGHT`` (0), in both directions; within the margin the real
     crotch still holds the legs short when the model's crotch is too high.
 
+    The feet (``floor``): the hull ends at the floor, where its lowest voxel centres
+    lie half a voxel above it, so the offset soles' pairs lifted the feet 1.5-2 cm
+    and shortened the shanks. With a floor the soles' pairs (foot vertices whose
+    normal points down) are dropped and a **floor anchor** holds each foot's lowest
+    vertex (the model's own surface, not the offset) at the floor: ``floor_weight``
+    times its squared height, both ways (the subject stands in the spread pose).
+
     Parameters
     ----------
     dims : BodyDimensions
@@ -715,6 +754,12 @@ def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: flo
         terms); ``TIP_WEIGHT`` when omitted, 0 turns the anchor off.
     area_weighted : bool, optional
         Area-weighted model-to-hull pairs; ``AREA_WEIGHTED`` when omitted.
+    floor : float, optional
+        Height of the floor the subject stands on (metres): adds the floor anchor
+        (``floor_weight`` times the squared height of each foot's lowest vertex
+        above it) and drops the soles' pairs. None: no anchor.
+    floor_weight : float, optional
+        ``FLOOR_WEIGHT`` when omitted.
 
     Returns
     -------
@@ -740,11 +785,14 @@ def fit_shape(dims: sk.BodyDimensions, params: F64, voxels: Any, voxel_size: flo
     anchor = _TipAnchor(weight, TIP_MARGIN * voxel_size) if weight > 0.0 else None
     area = AREA_WEIGHTED if area_weighted is None else area_weighted
     crotch = CROTCH_GHOST_MARGIN
+    w_floor = FLOOR_WEIGHT if floor_weight is None else floor_weight
+    floor_anchor = (w_floor, float(floor)) if floor is not None and w_floor > 0.0 else None
 
     def evaluate(p: F64, theta: F64, with_jacobian: bool
                  ) -> tuple[float, F64 | None, F64 | None]:
         cost, A, g = _data_terms(lin, surface, hull, hull_tree, offset, p, theta, with_jacobian,
-                                 anchor, area, HAND_MODEL_WEIGHT if anchor else 1.0, crotch)
+                                 anchor, area, HAND_MODEL_WEIGHT if anchor else 1.0, crotch,
+                                 floor_anchor)
         prior = prior_scale * (theta - 1.0) / lin.sigma
         cost += float(prior @ prior)
         if A is None or g is None:
@@ -784,13 +832,15 @@ START_TIE = 0.003
 
 
 def fit_body(dims: sk.BodyDimensions, poses: list[F64], voxels: Any, voxel_size: float,
-             start_iterations: int = 5, iterations: int = 15) -> ShapeFit:
+             start_iterations: int = 5, iterations: int = 15,
+             floor: float | None = None) -> ShapeFit:
     """:func:`fit_shape` from several starts; the lowest cost wins.
 
     Every pose of ``poses`` (heading candidates) times every start of
     :data:`START_LEGS` and :data:`START_HANDS` is fitted for
     ``start_iterations`` steps, and the best one for ``iterations`` more (a later
-    start of the same pose must be lower by :data:`START_TIE`).
+    start of the same pose must be lower by :data:`START_TIE`). ``floor``: see
+    :func:`fit_shape`.
     """
     linear = _LinearShape(dims, BodyShape.for_dimensions(dims))
     leg = dims.thigh + dims.shank
@@ -808,14 +858,14 @@ def fit_body(dims: sk.BodyDimensions, poses: list[F64], voxels: Any, voxel_size:
                 lifted = p.copy()
                 lifted[2] += (legs - 1.0) * leg * math.cos(float(np.linalg.norm(p[sk.L_HIP])))
                 fit = fit_shape(dims, lifted, voxels, voxel_size, start_iterations,
-                                linear=linear, factors=start)
+                                linear=linear, factors=start, floor=floor)
                 if best_here is None or fit.cost < best_here.cost * (1.0 - START_TIE):
                     best_here = fit
         if best is None or (best_here is not None and best_here.cost < best.cost):
             best = best_here
     assert best is not None
     return fit_shape(dims, best.params, voxels, voxel_size, iterations, linear=linear,
-                     factors=best.factors)
+                     factors=best.factors, floor=floor)
 
 
 @dataclass(frozen=True)
@@ -1075,7 +1125,10 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
         flipped = replace(m, heading=m.heading + math.pi, hands=m.hands[::-1], feet=m.feet[::-1])
         candidates.append(initial_pose(flipped)[1])
     if shape:
-        fit = fit_body(dims, candidates, voxels, voxel_size)
+        # The world's floor where the hull stands on it (DESIGN: z = 0); a hull whose
+        # lowest voxels lie elsewhere (a volume not on the floor) gets no anchor.
+        floor = FLOOR_Z if abs(m.floor - FLOOR_Z) <= voxel_size else None
+        fit = fit_body(dims, candidates, voxels, voxel_size, floor=floor)
         model = BodyModel(fit.dims, fit.shape)
         objective = Objective(model, voxels, voxel_size, max_distance)
         if final_smd:
