@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -155,6 +157,76 @@ def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_trut
     assert ft.tracker.model is ft.model and not out[-1].result.lost
 
 
+def test_live_shape_refit_runs_in_a_child_process_and_is_taken_up(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import time
+    from dataclasses import replace
+
+    from service.skeleton import spread_arms_params
+    from workers.tracker.init import dimensions_for_height
+    from workers.tracker.model import BodyModel
+    from workers.tracker.process import log_refit
+
+    # The subject of the foreground test above (upper arms 20 % longer than the table's).
+    table = dimensions_for_height(1.6)
+    reach = table.upper_arm + table.forearm + table.hand
+    upper = table.upper_arm * 1.2
+    rest = (reach - upper) / (table.forearm + table.hand)
+    dims = replace(table, upper_arm=upper, forearm=table.forearm * rest, hand=table.hand * rest)
+    subject = BodyModel(dims)
+    surface = np.flatnonzero(subject.surface_mask)
+
+    def hull(params: np.ndarray) -> np.ndarray:
+        cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
+        return ((cells + 0.5) * 0.02).astype(np.float32)
+
+    settings = PipelineSettings(refit_after=4, refit_bend=0.6, refit_joints=("l_elbow", "r_elbow"),
+                                tracker=TrackerSettings(smoothing_width=1))
+    start = spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims)
+    bent = start.copy()
+    bent[20] = bent[21] = 1.2
+
+    def frames(ft: FrameTracker) -> int:
+        ft.push(0, 0, hull(start))
+        assert ft.wait_for_initialisation(120.0)
+        frame = 1
+        for frame in range(1, 9):
+            p = start.copy()
+            p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.2)
+            ft.push(frame, frame, hull(p))
+        return frame
+
+    ft = FrameTracker(settings, 0.02, background_init=True, n_cameras=8)
+    frame = frames(ft)
+    assert ft.refit_status == "running"
+    child = ft._refit_job
+    assert child is not None and child.poll() is None and child.pid != os.getpid()
+    log_refit(ft)  # what the tracker process logs
+    assert "shape refit started" in capsys.readouterr().err
+    deadline = time.monotonic() + 180.0
+    while ft.refit_status == "running" and time.monotonic() < deadline:
+        frame += 1
+        assert not ft.push(frame, frame, hull(bent))[0].result.lost  # tracking goes on
+        time.sleep(0.05)
+    assert ft.refit_status == "taken" and ft.refit is not None and ft.refit_seconds > 0.0
+    assert ft.model is not None and ft.tracker is not None and ft.tracker.model is ft.model
+    assert abs(ft.model.dims.upper_arm - upper) < 0.5 * abs(table.upper_arm * 1.0 - upper)
+    assert child.wait(5.0) == 0 and ft._refit_job is None
+    log_refit(ft)
+    logged = capsys.readouterr().err
+    assert f"shape refit taken up at frame {ft.refit_frame}" in logged
+    assert f"upper arm {ft.model.dims.upper_arm:.3f}" in logged
+
+    # flush() while the refit runs ends its process; nothing is taken up.
+    stopped = FrameTracker(settings, 0.02, background_init=True, n_cameras=8)
+    frames(stopped)
+    child = stopped._refit_job
+    assert stopped.refit_status == "running" and child is not None
+    stopped.flush()
+    assert child.wait(5.0) != 0  # killed
+    assert stopped.refit is None and stopped.refit_status == "abandoned"
+
+
 def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     from service.skeleton import spread_arms_params
     from workers.tracker.model import BodyModel
@@ -174,6 +246,7 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     # A 4-camera rig is below refit_min_cameras (6): the same frames never refit it.
     four = FrameTracker(settings, 0.02, n_cameras=4)
     assert settings.refit_min_cameras == 6 and ft.refit_enabled and not four.refit_enabled
+    assert ft.refit_status == "waiting" and four.refit_status == "off"
     start = spread_arms_params((0.0, 0.0, 0.0), 0.5)
     for frame in range(14):
         p = start.copy()
@@ -185,6 +258,7 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
             # Frame 9 is the first with the knees at 0.4 rad < refit_bend: still waiting.
             assert ft.refit is None, frame
     assert ft.refit is not None and ft.refit_frame is not None and ft.refit_frame >= 10
+    assert ft.refit_status == "taken" and four.refit_status == "off"
     assert four.refit is None and four.tracker is not None and four.tracker.model is four.model
     assert four.model is not None and four.model.dims != ft.model.dims
     with pytest.raises(ValueError, match="refit_joints"):

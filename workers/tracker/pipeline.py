@@ -23,9 +23,11 @@ service's tracker process (:mod:`workers.tracker.process`) the hulls it receives
 so ``replay`` gives the poses of ``track``.
 
 With ``PipelineSettings.refit_after`` > 0 the body shape is refitted once over the
-initialisation frame and the frames where the elbows and knees bent most (off by
-default: it helps the 8-camera clips but loses legs on ``walk_circle`` with 4 cameras;
-docs/initialisation.md, 3b; see :class:`FrameTracker`).
+initialisation frame and the frames where the elbows and knees bent most, on rigs of
+``refit_min_cameras`` (6) or more: it helps the 8-camera clips but loses legs on
+``walk_circle`` with 4 cameras (docs/initialisation.md, 3b; see :class:`FrameTracker`).
+Live it runs in a child process, so that it does not hold the tracking thread's
+interpreter lock for its seconds of Python.
 
 Live, the initialisation (seconds) can run on a background thread
 (``FrameTracker(..., background_init=True)``): the frames that arrive meanwhile come
@@ -35,6 +37,9 @@ from the initialised pose on the newest hull once the thread is done.
 
 from __future__ import annotations
 
+import pickle
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -75,6 +80,9 @@ REFIT_MIN_CHANGE = 0.02
 #: The background initialisation's catch-up tracks every this many hulls that arrived while
 #: it ran (2: like a 15 fps camera; half the work of tracking them all).
 CATCH_UP_STRIDE = 2
+
+#: Niceness the live shape refit's child process adds to itself (below the pipeline).
+REFIT_NICE = 10
 
 
 @dataclass(frozen=True)
@@ -238,8 +246,8 @@ class FrameTracker:
         attempts are the same computation as in the foreground (same generator, nothing
         else draws from it meanwhile), but which hulls they see depends on timing.
     on_init_thread : callable, optional
-        Called first on each background thread, the initialisation's and the shape
-        refit's (e.g. to lower its scheduling priority).
+        Called first on each background initialisation thread (e.g. to lower its
+        scheduling priority).
     n_cameras : int, optional
         Cameras of the rig the hulls come from; the shape refit needs at least
         ``settings.refit_min_cameras`` (None: not checked).
@@ -253,9 +261,11 @@ class FrameTracker:
     and girths are refitted over those frames (:func:`workers.tracker.init.refit_body`,
     each frame's pose refined too), the full model is rebuilt and the tracker goes on with
     it from its current pose (colour clusters kept). It runs once, on the caller's thread
-    (seconds: ``TakePipeline``), or with ``background_init`` on a background thread while
-    tracking goes on with the old model; :attr:`refit` and :attr:`refit_seconds` tell
-    the outcome.
+    (seconds: ``TakePipeline``), or with ``background_init`` in a child process
+    (:mod:`workers.tracker.refit_child`, niced by :data:`REFIT_NICE`, killed by
+    :meth:`flush`) while tracking goes on with the old model, taken up by the first
+    :meth:`push` after it sent its result;
+    :attr:`refit`, :attr:`refit_seconds` and :attr:`refit_status` tell the outcome.
     """
 
     def __init__(self, settings: PipelineSettings, voxel_size: float,
@@ -307,14 +317,32 @@ class FrameTracker:
         # Stored frames, name -> (elbow bend, voxels, params); "init" has bend 0.
         self._refit_store: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
         self._tracked_since_init = 0
-        self._refit_state = "waiting"  # "running", "done"
-        self._refit_job: threading.Thread | None = None
+        self._refit_state = "waiting"  # "running", "done", "abandoned"
+        self._refit_job: subprocess.Popen[bytes] | None = None  # the live refit's process
+        self._refit_waiter: threading.Thread | None = None  # and the thread waiting for it
+        self._refit_started = 0.0
         self._refit_output: tuple[FramesFit, BodyModel] | BaseException | None = None
 
     @property
     def model(self) -> BodyModel | None:
         """The initialised subject model (None before initialisation)."""
         return self.initialisation.model if self.initialisation is not None else None
+
+    @property
+    def refit_status(self) -> str:
+        """Where the shape refit stands.
+
+        ``"off"`` (not enabled: ``refit_after`` 0, no ``refine_shape`` or too few
+        cameras), ``"waiting"`` (for the frames), ``"running"``, ``"taken"`` (the
+        tracker goes on with the refitted model since :attr:`refit_frame`), ``"kept"`` (it
+        ran and changed no length enough: the model is kept) or ``"abandoned"``
+        (:meth:`flush` ended it while it ran).
+        """
+        if not self.refit_enabled:
+            return "off"
+        if self._refit_state == "done":
+            return "taken" if self.refit_frame is not None else "kept"
+        return self._refit_state
 
     def push(self, frame: int, t_ns: int, voxels: np.ndarray | None,
              colours: np.ndarray | None = None, ms: dict[str, float] | None = None,
@@ -383,6 +411,13 @@ class FrameTracker:
         skips the catch-up).
         """
         self._stopped.set()
+        if self._refit_state == "running" and self._refit_job is not None:
+            # A live refit still running is abandoned.
+            self._refit_job.kill()
+            if self._refit_waiter is not None:
+                self._refit_waiter.join(timeout=5.0)
+            self._refit_job = self._refit_waiter = None
+            self._refit_state = "abandoned"
         return [self._emit(r) for r in self._smoother.flush()]
 
     @property
@@ -432,27 +467,47 @@ class FrameTracker:
                 stored.append((voxels, params))
         self._refit_store.clear()
         self._refit_state = "running"
+        poses = [p for _, p in stored]
+        hulls = [v for v, _ in stored]
+        self._refit_started = time.perf_counter()
+        if self.background_init:
+            self._start_refit_child(model, poses, hulls)
+            return
+        output: tuple[FramesFit, BodyModel] | BaseException
+        try:
+            fit = refit_body(model.dims, model.shape, poses, hulls, self.voxel_size)
+            output = (fit, model.with_shape(fit.dims, fit.shape))
+        except Exception as exc:  # raised by _collect_refit, as the live path's
+            output = exc
+        self.refit_seconds = time.perf_counter() - self._refit_started
+        self._refit_output = output
 
-        def run() -> None:
-            if self.background_init and self.on_init_thread is not None:
-                self.on_init_thread()  # live: below the tracking loop, as the initialisation
-            t0 = time.perf_counter()
+    def _start_refit_child(self, model: BodyModel, poses: list[np.ndarray],
+                           hulls: list[np.ndarray]) -> None:
+        """The live refit in :mod:`workers.tracker.refit_child`; a thread waits for it."""
+        job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE),
+                           protocol=pickle.HIGHEST_PROTOCOL)
+        proc = subprocess.Popen([sys.executable, "-m", "workers.tracker.refit_child"],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self._refit_job = proc
+
+        def wait() -> None:
+            # Blocking pipe I/O releases the interpreter lock: the tracking thread runs on.
             output: tuple[FramesFit, BodyModel] | BaseException
             try:
-                fit = refit_body(model.dims, model.shape, [p for _, p in stored],
-                                 [v for v, _ in stored], self.voxel_size)
-                output = (fit, model.with_shape(fit.dims, fit.shape))
-            except Exception as exc:  # handed to the tracking thread by _collect_refit
-                output = exc
+                reply, _ = proc.communicate(job)
+                status, value = pickle.loads(reply)
+                output = value if status == "ok" else RuntimeError(
+                    f"the shape refit failed: {value}")
+            except Exception as exc:
+                output = RuntimeError(f"the shape refit's process ended (exit code "
+                                      f"{proc.returncode}) without a result: {exc}")
             with self._lock:
-                self.refit_seconds = time.perf_counter() - t0
+                self.refit_seconds = time.perf_counter() - self._refit_started
                 self._refit_output = output
 
-        if self.background_init:
-            self._refit_job = threading.Thread(target=run, name="hulltrack-refit", daemon=True)
-            self._refit_job.start()
-        else:
-            run()
+        self._refit_waiter = threading.Thread(target=wait, name="hulltrack-refit", daemon=True)
+        self._refit_waiter.start()
 
     def _collect_refit(self, frame: int) -> None:
         """Take up a finished shape refit: the tracker goes on with the new model."""
@@ -463,7 +518,7 @@ class FrameTracker:
         if output is None:
             return
         self._refit_state = "done"
-        self._refit_job = None
+        self._refit_job = self._refit_waiter = None
         if isinstance(output, BaseException):
             raise output
         fit, model = output

@@ -21,6 +21,12 @@ receiving hulls and passes each on at once as ``"lost": true, "initialising": tr
 (counted ``untracked_init``, not dropped); the first hull after it is tracked from the
 initialised pose. ``--pace fast`` initialises in the loop, as ``track`` does, so its poses
 are ``track``'s.
+
+With 6 cameras or more (``refit_min_cameras``) the body shape is refitted once over the
+most bent frames (``FrameTracker``'s shape refit; the rig's size comes from the first hull's
+``cameras`` and ``missing``). Live it runs in a child process (:mod:`workers.tracker.refit_child`,
+seconds) while this loop goes on tracking with the old model; fast, in the loop. Its start
+and outcome are logged.
 """
 
 from __future__ import annotations
@@ -78,6 +84,22 @@ def warm_up(settings: PipelineSettings, voxel_size: float) -> None:
     tracker = Tracker(model, params, settings.tracker, np.random.default_rng(0))
     for frame in range(2):
         tracker.track(frame, voxels, voxel_size)
+
+
+def log_refit(stream: FrameTracker) -> None:
+    """Say when the shape refit starts, and what it changed (on the log, once each)."""
+    status = stream.refit_status
+    if status == "running" and stream.background_init:
+        log("tracker", "shape refit started over the most bent frames (in a child process)")
+    elif status == "kept" and stream.refit is None:
+        log("tracker", f"shape refit done in {stream.refit_seconds:.1f} s: "
+                       "no length changed enough, the model is kept")
+    elif status == "taken" and stream.refit is not None:
+        dims = stream.refit.dims
+        lengths = ", ".join(f"{name.replace('_', ' ')} {getattr(dims, name):.3f}"
+                            for name in ("upper_arm", "forearm", "thigh", "shank", "spine"))
+        log("tracker", f"shape refit taken up at frame {stream.refit_frame} "
+                       f"({stream.refit_seconds:.1f} s): {lengths} m")
 
 
 def pipeline_settings(config: ServiceConfig) -> PipelineSettings:
@@ -191,8 +213,11 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                          "arrays": [a.copy() for a in msg.arrays] if forward_hull else []}
                 frame = int(msg.header.get("frame", msg.seq))
                 tracked_before = stream.tracker is not None
+                refit_before = stream.refit_status
                 publish(stream.push(frame, msg.t_ns, voxels, colours,
                                     dict(msg.header.get("ms", {})), extra))
+                if stream.refit_status != refit_before:
+                    log_refit(stream)
                 if tracked_before and voxels is not None:
                     # This thread's CPU time: what tracking costs, whatever else shares the
                     # core (the wall-clock ``track`` ms include waiting for it).
