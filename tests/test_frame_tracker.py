@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -114,15 +116,18 @@ def test_background_initialisation_reports_no_spread_pose_after_init_frames() ->
     assert ft.tracker is None and ft.untracked_init == frame
 
 
-def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_truth() -> None:
+def _long_upper_arm_subject() -> tuple[Any, float, float, Callable[[np.ndarray], np.ndarray]]:
+    """Upper arms 20 % longer than the table's at the table's reach (1.6 m): the spread-arms
+    initialisation cannot see it, the frames where the elbows bend can.
+
+    Returns the dimensions, the true upper arm, the table's, and the subject's voxelised
+    surface (2 cm) at given parameters.
+    """
     from dataclasses import replace
 
-    from service.skeleton import spread_arms_params
     from workers.tracker.init import dimensions_for_height
     from workers.tracker.model import BodyModel
 
-    # Upper arms 20 % longer than the table's at the table's reach: the spread-arms
-    # initialisation cannot see it, the frames where the elbows bend can.
     table = dimensions_for_height(1.6)
     reach = table.upper_arm + table.forearm + table.hand
     upper = table.upper_arm * 1.2
@@ -134,6 +139,14 @@ def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_trut
     def hull(params: np.ndarray) -> np.ndarray:
         cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
         return ((cells + 0.5) * 0.02).astype(np.float32)
+
+    return dims, upper, table.upper_arm, hull
+
+
+def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_truth() -> None:
+    from service.skeleton import spread_arms_params
+
+    dims, upper, _, hull = _long_upper_arm_subject()
 
     settings = PipelineSettings(refit_after=4, refit_bend=0.6, refit_joints=("l_elbow", "r_elbow"),
                                 tracker=TrackerSettings(smoothing_width=1))
@@ -160,25 +173,11 @@ def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_trut
 def test_live_shape_refit_runs_in_a_child_process_and_is_taken_up(
         capsys: pytest.CaptureFixture[str]) -> None:
     import time
-    from dataclasses import replace
 
     from service.skeleton import spread_arms_params
-    from workers.tracker.init import dimensions_for_height
-    from workers.tracker.model import BodyModel
     from workers.tracker.process import log_refit
 
-    # The subject of the foreground test above (upper arms 20 % longer than the table's).
-    table = dimensions_for_height(1.6)
-    reach = table.upper_arm + table.forearm + table.hand
-    upper = table.upper_arm * 1.2
-    rest = (reach - upper) / (table.forearm + table.hand)
-    dims = replace(table, upper_arm=upper, forearm=table.forearm * rest, hand=table.hand * rest)
-    subject = BodyModel(dims)
-    surface = np.flatnonzero(subject.surface_mask)
-
-    def hull(params: np.ndarray) -> np.ndarray:
-        cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
-        return ((cells + 0.5) * 0.02).astype(np.float32)
+    dims, upper, table_upper_arm, hull = _long_upper_arm_subject()
 
     settings = PipelineSettings(refit_after=4, refit_bend=0.6, refit_joints=("l_elbow", "r_elbow"),
                                 tracker=TrackerSettings(smoothing_width=1))
@@ -210,7 +209,7 @@ def test_live_shape_refit_runs_in_a_child_process_and_is_taken_up(
         time.sleep(0.05)
     assert ft.refit_status == "taken" and ft.refit is not None and ft.refit_seconds > 0.0
     assert ft.model is not None and ft.tracker is not None and ft.tracker.model is ft.model
-    assert abs(ft.model.dims.upper_arm - upper) < 0.5 * abs(table.upper_arm * 1.0 - upper)
+    assert abs(ft.model.dims.upper_arm - upper) < 0.5 * abs(table_upper_arm - upper)
     assert child.wait(5.0) == 0 and ft._refit_job is None
     log_refit(ft)
     logged = capsys.readouterr().err
