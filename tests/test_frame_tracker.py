@@ -226,6 +226,40 @@ def test_live_shape_refit_runs_in_a_child_process_and_is_taken_up(
     assert stopped.refit is None and stopped.refit_status == "abandoned"
 
 
+def test_a_failed_live_refit_is_reported_and_the_model_kept(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import time
+
+    from service.skeleton import spread_arms_params
+    from workers.tracker.process import log_refit
+
+    # refit_after far away: the refit is started by hand, on hulls it must reject.
+    settings = PipelineSettings(refit_after=1000, tracker=TrackerSettings(smoothing_width=1))
+    ft = FrameTracker(settings, 0.02, background_init=True, n_cameras=8)
+    start = spread_arms_params((0.1, 0.2, 0.0))
+    hull = _hull(start)
+    ft.push(0, 0, hull)
+    assert ft.wait_for_initialisation(120.0)
+    ft.push(1, 1, hull)  # takes the initialisation up
+    assert ft.tracker is not None
+    model = ft.model
+    assert model is not None
+    ft._refit_state = "running"
+    ft._start_refit_child(model, [ft.tracker.current], [np.zeros((2, 3), np.float32)])
+    deadline = time.monotonic() + 120.0
+    frame = 2
+    while ft.refit_status == "running" and time.monotonic() < deadline:
+        assert not ft.push(frame, frame, hull)[0].result.lost  # tracking goes on
+        frame += 1
+        time.sleep(0.05)
+    assert ft.refit_status == "failed" and ft.refit is None and ft.model is model
+    assert ft.refit_error is not None and "ValueError" in ft.refit_error
+    assert not ft.push(frame, frame, hull)[0].result.lost
+    log_refit(ft)
+    assert "shape refit failed, the model is kept: the shape refit failed: ValueError" in (
+        capsys.readouterr().err)
+
+
 def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     from service.skeleton import spread_arms_params
     from workers.tracker.model import BodyModel

@@ -37,6 +37,7 @@ from the initialised pose on the newest hull once the thread is done.
 
 from __future__ import annotations
 
+import os
 import pickle
 import subprocess
 import sys
@@ -44,6 +45,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -317,10 +319,12 @@ class FrameTracker:
         # Stored frames, name -> (elbow bend, voxels, params); "init" has bend 0.
         self._refit_store: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
         self._tracked_since_init = 0
-        self._refit_state = "waiting"  # "running", "done", "abandoned"
+        self._refit_state = "waiting"  # "running", "done", "failed", "abandoned"
         self._refit_job: subprocess.Popen[bytes] | None = None  # the live refit's process
         self._refit_waiter: threading.Thread | None = None  # and the thread waiting for it
         self._refit_started = 0.0
+        #: Why the live shape refit failed (``refit_status`` "failed"), else None.
+        self.refit_error: str | None = None
         self._refit_output: tuple[FramesFit, BodyModel] | BaseException | None = None
 
     @property
@@ -335,7 +339,8 @@ class FrameTracker:
         ``"off"`` (not enabled: ``refit_after`` 0, no ``refine_shape`` or too few
         cameras), ``"waiting"`` (for the frames), ``"running"``, ``"taken"`` (the
         tracker goes on with the refitted model since :attr:`refit_frame`), ``"kept"`` (it
-        ran and changed no length enough: the model is kept) or ``"abandoned"``
+        ran and changed no length enough: the model is kept), ``"failed"`` (live only:
+        :attr:`refit_error` says why; the model is kept) or ``"abandoned"``
         (:meth:`flush` ended it while it ran).
         """
         if not self.refit_enabled:
@@ -487,8 +492,12 @@ class FrameTracker:
         """The live refit in :mod:`workers.tracker.refit_child`; a thread waits for it."""
         job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE),
                            protocol=pickle.HIGHEST_PROTOCOL)
+        # The child imports this package from where the parent did, installed or not.
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, (root, env.get("PYTHONPATH"))))
         proc = subprocess.Popen([sys.executable, "-m", "workers.tracker.refit_child"],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self._refit_job = proc
 
         def wait() -> None:
@@ -520,7 +529,12 @@ class FrameTracker:
         self._refit_state = "done"
         self._refit_job = self._refit_waiter = None
         if isinstance(output, BaseException):
-            raise output
+            if not self.background_init:
+                raise output
+            # Live, a failed refit costs its gain, not the tracking: the model is kept.
+            self._refit_state = "failed"
+            self.refit_error = str(output)
+            return
         fit, model = output
         old_dims = self.initialisation.model.dims if self.initialisation is not None else None
         changes = [abs(getattr(fit.dims, name) / getattr(old_dims, name) - 1.0)

@@ -91,6 +91,8 @@ def log_refit(stream: FrameTracker) -> None:
     status = stream.refit_status
     if status == "running" and stream.background_init:
         log("tracker", "shape refit started over the most bent frames (in a child process)")
+    elif status == "failed":
+        log("tracker", f"shape refit failed, the model is kept: {stream.refit_error}", 4)
     elif status == "kept" and stream.refit is None:
         log("tracker", f"shape refit done in {stream.refit_seconds:.1f} s: "
                        "no length changed enough, the model is kept")
