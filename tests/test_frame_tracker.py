@@ -216,14 +216,18 @@ def test_live_shape_refit_runs_in_a_child_process_and_is_taken_up(
     assert f"shape refit taken up at frame {ft.refit_frame}" in logged
     assert f"upper arm {ft.model.dims.upper_arm:.3f}" in logged
 
-    # flush() while the refit runs ends its process; nothing is taken up.
+    # close() (the tracker process's exit; flush() calls it too) while the refit runs
+    # ends its process; nothing is taken up, and the stream can still be flushed.
     stopped = FrameTracker(settings, 0.02, background_init=True, n_cameras=8)
     frames(stopped)
     child = stopped._refit_job
     assert stopped.refit_status == "running" and child is not None
-    stopped.flush()
+    stopped.close()
     assert child.wait(5.0) != 0  # killed
     assert stopped.refit is None and stopped.refit_status == "abandoned"
+    stopped.close()
+    stopped.flush()
+    assert stopped.refit_status == "abandoned"
 
 
 def test_a_failed_live_refit_is_reported_and_the_model_kept(

@@ -341,7 +341,7 @@ class FrameTracker:
         tracker goes on with the refitted model since :attr:`refit_frame`), ``"kept"`` (it
         ran and changed no length enough: the model is kept), ``"failed"`` (live only:
         :attr:`refit_error` says why; the model is kept) or ``"abandoned"``
-        (:meth:`flush` ended it while it ran).
+        (:meth:`close` or :meth:`flush` ended it while it ran).
         """
         if not self.refit_enabled:
             return "off"
@@ -415,15 +415,19 @@ class FrameTracker:
         A background initialisation still running is abandoned (its thread is a daemon and
         skips the catch-up).
         """
+        self.close()
+        return [self._emit(r) for r in self._smoother.flush()]
+
+    def close(self) -> None:
+        """Stop the background work: a background initialisation is abandoned, a live
+        shape refit's process killed (``refit_status`` "abandoned"). Idempotent."""
         self._stopped.set()
         if self._refit_state == "running" and self._refit_job is not None:
-            # A live refit still running is abandoned.
             self._refit_job.kill()
             if self._refit_waiter is not None:
                 self._refit_waiter.join(timeout=5.0)
             self._refit_job = self._refit_waiter = None
             self._refit_state = "abandoned"
-        return [self._emit(r) for r in self._smoother.flush()]
 
     @property
     def initialising(self) -> bool:

@@ -131,6 +131,7 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
     hwm = config.transport.hwm_live if live else config.transport.hwm_fast
     rt = WorkerRuntime(config.endpoints.status, "tracker", "tracker",
                        config.supervisor.heartbeat_s)
+    stream: FrameTracker | None = None
     try:
         pull = rt.socket(zmq.PULL, config.endpoints.hull, bind=True, hwm=1 if live else hwm)
         if live:
@@ -146,7 +147,6 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         elif config.cameras and config.cameras[0].fps:
             fps = float(config.cameras[0].fps)
         settings = pipeline_settings(config)
-        stream: FrameTracker | None = None
         forward_hull = config.rerun.sink != "off" and config.rerun.hull
         source = config.endpoints.hull
         if config.volume.min is not None and config.volume.max is not None:
@@ -232,6 +232,8 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                                             if track_cpu_ms else 0.0))
         return rt.stop.exit_status
     finally:
+        if stream is not None:
+            stream.close()  # a live shape refit's process ends with the tracker
         rt.close()
 
 
