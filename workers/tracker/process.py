@@ -93,7 +93,7 @@ def log_refit(stream: FrameTracker) -> None:
         log("tracker", "shape refit started over the most bent frames (in a child process)")
     elif status == "failed":
         log("tracker", f"shape refit failed, the model is kept: {stream.refit_error}", 4)
-    elif status == "kept" and stream.refit is None:
+    elif status == "kept":
         log("tracker", f"shape refit done in {stream.refit_seconds:.1f} s: "
                        "no length changed enough, the model is kept")
     elif status == "taken" and stream.refit is not None:

@@ -274,9 +274,10 @@ class SMD:
             ids = sampler.draw(rng, parts)
             ev = objective.evaluate(p, ids)
             costs.append(ev.cost)
-            p = p.copy()
             if s.lam == 0.0:
-                # Eqs. (2)-(6) with lambda = 0 in one kernel call, in place on p, a, v.
+                # Eqs. (2)-(6) with lambda = 0 in one kernel call, in place on p, a, v
+                # (on a copy: recent holds the earlier iterates).
+                p = p.copy()
                 largest_t, largest_r = _smd_kernels.smd_step(
                     p, np.ascontiguousarray(ev.gradient, dtype=np.float64), freef, a, v,
                     self._mu, self._a_max, self._clip, self._max_change is not None, it > 1,
