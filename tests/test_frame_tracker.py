@@ -308,3 +308,39 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
         PipelineSettings(refit_min_cameras=-1)
     with pytest.raises(ValueError, match="n_cameras"):
         FrameTracker(settings, 0.02, n_cameras=0)
+
+
+def test_the_hull_s_cameras_reach_the_tracker_by_name() -> None:
+    # The arm twist starts draw the hull into the cameras that made it: push() names them
+    # (the service: the hull header's ``cameras``), the rest of the rig is left out.
+    import math
+
+    from service.calibration import Camera
+    from service.skeleton import spread_arms_params
+
+    rig = {f"cam{k}": Camera.look_at(f"cam{k}", (3 * math.cos(k), 3 * math.sin(k), 1.5),
+                                     (0.0, 0.0, 0.9)) for k in range(3)}
+    settings = PipelineSettings(refine_shape=False, tracker=TrackerSettings(smoothing_width=1))
+    ft = FrameTracker(settings, 0.02, cameras=rig)
+    assert not ft.refit_enabled             # 3 cameras: below refit_min_cameras
+    hull = _hull(spread_arms_params((0.1, 0.2, 0.0)))
+    ft.push(0, 1, hull)
+    assert ft.tracker is not None
+    seen: list[Any] = []
+    original = ft.tracker.track
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        seen.append(args[4] if len(args) > 4 else kwargs.get("cameras"))
+        return original(*args, **kwargs)
+
+    ft.tracker.track = spy  # type: ignore[method-assign]
+    ft.push(1, 2, hull)
+    ft.push(2, 3, hull, camera_names=["cam2", "cam0"])
+    assert [[c.name for c in cams] for cams in seen] == [["cam0", "cam1", "cam2"],
+                                                         ["cam2", "cam0"]]
+    with pytest.raises(ValueError, match=r"cameras \['cam9'\] that the rig does not have"):
+        ft.push(3, 4, hull, camera_names=["cam9"])
+    # Without a rig the tracker gets none (and tries no silhouette twist starts).
+    bare = FrameTracker(settings, 0.02)
+    bare.push(0, 1, hull)
+    assert bare.tracker is not None and bare.tracker.twists_tried == 0

@@ -10,6 +10,7 @@ import pytest
 from hulls import LIMB_INDEX, VOXEL, perfect_hull
 
 from service import skeleton as sk
+from service.calibration import Camera
 from workers.synth.motions import procedural_motion
 from workers.tracker.colour import ColourModel, ColourSettings, bgr_to_yuv, kmeans
 from workers.tracker.mesh import PARTS, vertex_normals
@@ -606,6 +607,34 @@ def test_hull_proposal_recovers_a_wrongly_bent_leg(model: BodyModel) -> None:
     assert spent == 0
 
 
+@pytest.mark.parametrize("acceptance", ["hull+silhouette", "silhouette"])
+def test_hull_proposal_judged_by_the_silhouettes(model: BodyModel, acceptance: str) -> None:
+    # The same bent-knee proposal, judged (also, or only) by the hull's projection into 4
+    # cameras: the straightened leg covers the true leg's pixels and is taken.
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    leg = next(limb for limb in LIMBS if limb.name == "r_leg")
+    wrong = truth.copy()
+    wrong[leg.hinge] = 1.4
+    ankle = sk.ALL_JOINTS.index("r_ankle")
+    tracker = Tracker(model, wrong, TrackerSettings(proposal_acceptance=acceptance),
+                      rng=np.random.default_rng(0))
+    objective = tracker.objective(voxels, VOXEL)
+    fixed, iterations = tracker.propose_limbs(objective, voxels, VOXEL, wrong, _ring())
+    assert iterations > 0 and tracker.proposals_accepted == 1
+    assert np.linalg.norm(model.joint_array(fixed)[ankle] - model.joint_array(truth)[ankle]) < 0.04
+    # A margin no refit can beat rejects it (the silhouette test is applied).
+    strict = Tracker(model, wrong, TrackerSettings(proposal_acceptance=acceptance,
+                                                   silhouette_margin=10 ** 6),
+                     rng=np.random.default_rng(0))
+    kept, _ = strict.propose_limbs(strict.objective(voxels, VOXEL), voxels, VOXEL, wrong,
+                                   _ring())
+    assert strict.proposals_tried >= 1 and strict.proposals_accepted == 0
+    np.testing.assert_array_equal(kept, wrong)
+    with pytest.raises(ValueError, match="proposal_acceptance"):
+        TrackerSettings(proposal_acceptance="masks")
+
+
 def test_lead_stage_fits_every_part_from_the_prediction_before_the_torso(
         model: BodyModel) -> None:
     # The 4-camera walk failure (docs/tracker.md): the torso stage alone, from the
@@ -649,31 +678,58 @@ def test_lead_stage_fits_every_part_from_the_prediction_before_the_torso(
     assert TrackerSettings(**from_json).torso_parts == ("torso", "head")
 
 
-def test_twist_starts_recover_a_bent_arm_in_the_wrong_plane(model: BodyModel) -> None:
+def _ring(n: int = 4, radius: float = 3.5) -> list[Camera]:
+    """320x240 cameras on a circle around the origin, 1.6 m up."""
+    return [Camera.look_at(f"cam{k}", (radius * math.cos(2 * math.pi * k / n + 0.3),
+                                       radius * math.sin(2 * math.pi * k / n + 0.3), 1.6),
+                           (0.0, 0.0, 0.9), size=(320, 240), focal=288.0) for k in range(n)]
+
+
+@pytest.mark.parametrize("acceptance", ["silhouette", "hull"])
+def test_twist_starts_recover_a_bent_arm_in_the_wrong_plane(model: BodyModel,
+                                                            acceptance: str) -> None:
     arm = next(limb for limb in LIMBS if limb.name == "l_arm")
     truth = sk.spread_arms_params((0.0, 0.0, 0.0))
     truth[arm.hinge] = 1.2                          # the elbow bent
     voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    cameras = _ring() if acceptance == "silhouette" else None
     # The fit's twist 1 rad off: the elbow in place, the forearm in the wrong plane.
     wrong = truth.copy()
     wrong[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_z(1.0))
-    settings = TrackerSettings(arm_twists=(0.5, -0.5, 1.0, -1.0), arm_twist_straighten=True)
+    settings = TrackerSettings(arm_twists=(0.5, -0.5, 1.0, -1.0), arm_twist_straighten=True,
+                               arm_twist_acceptance=acceptance)
     tracker = Tracker(model, wrong, settings, rng=np.random.default_rng(0))
     objective = tracker.objective(voxels, VOXEL)
     wrist, elbow = sk.ALL_JOINTS.index("l_wrist"), sk.ALL_JOINTS.index("l_elbow")
     true_joints = model.joint_array(truth)
     assert np.linalg.norm(model.joint_array(wrong)[elbow] - true_joints[elbow]) < 0.01
     assert np.linalg.norm(model.joint_array(wrong)[wrist] - true_joints[wrist]) > 0.15
-    fixed, iterations = tracker.twist_arms(objective, voxels, VOXEL, wrong, wrong)
+    fixed, iterations = tracker.twist_arms(objective, voxels, VOXEL, wrong, wrong, cameras)
     assert iterations > 0 and tracker.twists_accepted == 1
     assert np.linalg.norm(model.joint_array(fixed)[wrist] - true_joints[wrist]) < 0.04
     # A straight arm does not trigger; a fitting bent arm is kept.
     straight = sk.spread_arms_params((0.0, 0.0, 0.0))
-    same, spent = tracker.twist_arms(objective, voxels, VOXEL, straight, straight)
+    same, spent = tracker.twist_arms(objective, voxels, VOXEL, straight, straight, cameras)
     np.testing.assert_array_equal(same, straight)
     assert spent == 0
-    kept, _ = tracker.twist_arms(objective, voxels, VOXEL, truth, truth)
+    kept, _ = tracker.twist_arms(objective, voxels, VOXEL, truth, truth, cameras)
     assert np.linalg.norm(model.joint_array(kept)[wrist] - true_joints[wrist]) < 0.04
+    if acceptance == "silhouette":
+        with pytest.raises(ValueError, match="needs the hull's cameras"):
+            tracker.twist_arms(objective, voxels, VOXEL, wrong, wrong)
+
+
+def test_silhouette_twists_run_only_with_the_cameras(model: BodyModel) -> None:
+    # By default the twist starts are judged by the hull's projection; without the
+    # cameras track() does not try them (and needs nothing it was not given).
+    arm = next(limb for limb in LIMBS if limb.name == "r_arm")
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    truth[arm.hinge] = 1.0
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    for cameras, tried in ((None, 0), (_ring(), 1)):
+        tracker = Tracker(model, truth, TrackerSettings(), rng=np.random.default_rng(1))
+        r = tracker.track(1, voxels, VOXEL, cameras=cameras)
+        assert not r.lost and tracker.twists_tried == tried
 
 
 def test_arm_twist_settings_are_validated() -> None:
@@ -681,3 +737,9 @@ def test_arm_twist_settings_are_validated() -> None:
         TrackerSettings(arm_twists=(float("nan"),))
     with pytest.raises(ValueError, match="arm_twist"):
         TrackerSettings(arm_twists=(0.5,), arm_twist_every=0)
+    with pytest.raises(ValueError, match="arm_twist_acceptance"):
+        TrackerSettings(arm_twist_acceptance="masks")
+    for bad in ({"arm_twist_cost_slack": 0.9}, {"silhouette_margin": -1},
+                {"silhouette_width": 0}):
+        with pytest.raises(ValueError, match="silhouette_width"):
+            TrackerSettings(**bad)

@@ -43,13 +43,14 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from service.calibration import Camera
 from service.poses import pose_record
 from service.skeleton import BodyDimensions
 from service.take import Take
@@ -252,7 +253,11 @@ class FrameTracker:
         scheduling priority).
     n_cameras : int, optional
         Cameras of the rig the hulls come from; the shape refit needs at least
-        ``settings.refit_min_cameras`` (None: not checked).
+        ``settings.refit_min_cameras`` (None: not checked; with ``cameras``, their number).
+    cameras : mapping of str to Camera, optional
+        The rig's calibrated cameras, by name: the tracker's arm twist starts judge their
+        refits by the hull's projection into the cameras that made each hull
+        (:mod:`workers.tracker.silhouette`); without them those starts are not tried.
 
     Notes
     -----
@@ -274,8 +279,12 @@ class FrameTracker:
                  on_no_spread: Callable[[str], None] | None = None,
                  background_init: bool = False,
                  on_init_thread: Callable[[], None] | None = None,
-                 n_cameras: int | None = None) -> None:
+                 n_cameras: int | None = None,
+                 cameras: Mapping[str, Camera] | None = None) -> None:
         self.settings = settings
+        self.cameras = dict(cameras) if cameras is not None else None
+        if n_cameras is None and self.cameras is not None:
+            n_cameras = len(self.cameras)
         if n_cameras is not None and n_cameras < 1:
             raise ValueError(f"n_cameras must be a positive number of cameras, got {n_cameras}")
         #: Whether the shape refit may run: ``refit_after`` > 0, ``refine_shape`` and a
@@ -308,7 +317,8 @@ class FrameTracker:
         # Hulls received while a background attempt runs, (frame, voxels, colours): once
         # initialised, the thread tracks through them (every CATCH_UP_STRIDE-th) to bring
         # the pose up to date before handing the tracker over. Guarded by _lock.
-        self._backlog: list[tuple[int, np.ndarray, np.ndarray | None]] = []
+        self._backlog: list[tuple[int, np.ndarray, np.ndarray | None,
+                                  list[Camera] | None]] = []
         self._lock = threading.Lock()
         self._stopped = threading.Event()
         #: The shape refit's outcome (None until it ran), its seconds and the frame it
@@ -351,7 +361,8 @@ class FrameTracker:
 
     def push(self, frame: int, t_ns: int, voxels: np.ndarray | None,
              colours: np.ndarray | None = None, ms: dict[str, float] | None = None,
-             extra: dict[str, Any] | None = None) -> list[TrackedFrame]:
+             extra: dict[str, Any] | None = None,
+             camera_names: Sequence[str] | None = None) -> list[TrackedFrame]:
         """Track one frame; returns the frames the moving average lets out (maybe none).
 
         Parameters
@@ -369,21 +380,26 @@ class FrameTracker:
             Milliseconds of the stages before tracking; ``track`` is added.
         extra : dict, optional
             Passed through to the frame's :class:`TrackedFrame`.
+        camera_names : sequence of str, optional
+            The cameras whose silhouettes made this hull (None: all of ``cameras``).
 
         Raises
         ------
         NoSpreadPose
             Without ``on_no_spread``, when none of the first ``init_frames`` frames
             shows the spread-arms pose.
+        ValueError
+            On a camera name the rig does not have.
         """
         t0 = time.perf_counter()
+        active = self._active_cameras(camera_names)
         if self._first is None:
             self._first = frame
         result: FrameResult | None = None
         initialising = False
         if voxels is not None:
             if self.tracker is None and self.background_init:
-                initialising = not self._collect_background(frame, voxels, colours)
+                initialising = not self._collect_background(frame, voxels, colours, active)
                 if initialising:
                     self._start_background(voxels, colours)
             if self.tracker is None and not self.background_init:
@@ -392,7 +408,7 @@ class FrameTracker:
                     self._check_search(frame)
             elif self.tracker is not None:
                 self._collect_refit(frame)
-                result = self.tracker.track(frame, voxels, self.voxel_size, colours)
+                result = self.tracker.track(frame, voxels, self.voxel_size, colours, active)
                 if result.lost and self.tracker.lost_run >= self.settings.reinit_after:
                     self._try_reinitialise(voxels)
                 elif not result.lost:
@@ -408,6 +424,17 @@ class FrameTracker:
         self._pending[frame] = (stage_ms, int(t_ns), kept, colours, dict(extra or {}),
                                 initialising, dims)
         return [self._emit(r) for r in self._smoother.push(result)]
+
+    def _active_cameras(self, names: Sequence[str] | None) -> list[Camera] | None:
+        if self.cameras is None:
+            return None
+        if names is None:
+            return list(self.cameras.values())
+        unknown = [n for n in names if n not in self.cameras]
+        if unknown:
+            raise ValueError(f"hull made by cameras {unknown} that the rig does not have "
+                             f"(it has {', '.join(self.cameras)})")
+        return [self.cameras[n] for n in names]
 
     def flush(self) -> list[TrackedFrame]:
         """The frames the moving average still holds (end of the take or stream).
@@ -603,11 +630,12 @@ class FrameTracker:
                 if len(self._backlog) < CATCH_UP_STRIDE:
                     return
                 items, self._backlog = self._backlog, []
-            for frame, voxels, colours in items[CATCH_UP_STRIDE - 1::CATCH_UP_STRIDE]:
-                tracker.track(frame, voxels, self.voxel_size, colours)
+            for frame, voxels, colours, cams in items[CATCH_UP_STRIDE - 1::CATCH_UP_STRIDE]:
+                tracker.track(frame, voxels, self.voxel_size, colours, cams)
 
     def _collect_background(self, frame: int, voxels: np.ndarray,
-                            colours: np.ndarray | None) -> bool:
+                            colours: np.ndarray | None,
+                            cameras: list[Camera] | None = None) -> bool:
         """Take up a finished background attempt's outcome; True when now initialised.
 
         While an attempt runs, the hull joins its catch-up backlog.
@@ -619,7 +647,8 @@ class FrameTracker:
             finished = self._job_result is not None or self._job_error is not None
             if not finished:
                 self._backlog.append((frame, np.array(voxels, copy=True),
-                                      None if colours is None else np.array(colours, copy=True)))
+                                      None if colours is None else np.array(colours, copy=True),
+                                      cameras))
                 return False
             result, self._job_result = self._job_result, None
             error, self._job_error = self._job_error, None
@@ -719,7 +748,7 @@ class TakePipeline:
                                               min_views=hull_min_views(s.min_views,
                                                                        len(take.rig)))
         self.texturer = SurfaceTexturer(take.rig, self.grid) if s.colour else None
-        self.frames = FrameTracker(s, self.voxel_size, n_cameras=len(take.rig))
+        self.frames = FrameTracker(s, self.voxel_size, cameras=take.rig)
 
     @property
     def model(self) -> BodyModel | None:

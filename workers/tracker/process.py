@@ -22,6 +22,10 @@ receiving hulls and passes each on at once as ``"lost": true, "initialising": tr
 initialised pose. ``--pace fast`` initialises in the loop, as ``track`` does, so its poses
 are ``track``'s.
 
+The rig (``rig`` of the config, else the take's) gives the tracker the cameras named in each
+hull's ``cameras``: the arm twist starts judge their refits by the hull's projection into
+them (workers/tracker/silhouette.py).
+
 With 6 cameras or more (``refit_min_cameras``) the body shape is refitted once over the
 most bent frames (``FrameTracker``'s shape refit; the rig's size comes from the first hull's
 ``cameras`` and ``missing``). Live it runs in a child process (:mod:`workers.tracker.refit_child`,
@@ -40,6 +44,7 @@ from collections import deque
 import numpy as np
 import zmq
 
+from service.calibration import Rig
 from service.config import ServiceConfig
 from service.lifecycle import WorkerRuntime, log
 from service.transport import Sender, receive_batch
@@ -139,11 +144,13 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         push = rt.socket(zmq.PUSH, config.endpoints.poses, bind=False, hwm=max(hwm, 16))
         sender = Sender(push, live, rt.stop)
         fps = 30.0
+        rig: Rig | None = Rig.load(config.rig) if config.rig is not None else None
         if config.take is not None:
             from service.take import Take
 
             with Take.open(config.take) as take:
                 fps = float(take.fps)
+                rig = rig if rig is not None else take.rig
         elif config.cameras and config.cameras[0].fps:
             fps = float(config.cameras[0].fps)
         settings = pipeline_settings(config)
@@ -202,7 +209,7 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                     stream = FrameTracker(settings, float(msg.header["voxel_size"]), no_spread,
                                           background_init=live,
                                           on_init_thread=lower_thread_priority,
-                                          n_cameras=rig_size or None)
+                                          n_cameras=rig_size or None, cameras=rig)
                 received_ns = time.time_ns()
                 t0 = time.perf_counter()
                 c0 = time.thread_time()
@@ -217,7 +224,8 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                 tracked_before = stream.tracker is not None
                 refit_before = stream.refit_status
                 publish(stream.push(frame, msg.t_ns, voxels, colours,
-                                    dict(msg.header.get("ms", {})), extra))
+                                    dict(msg.header.get("ms", {})), extra,
+                                    msg.header.get("cameras") if rig is not None else None))
                 if stream.refit_status != refit_before:
                     log_refit(stream)
                 if tracked_before and voxels is not None:

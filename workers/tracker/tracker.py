@@ -83,6 +83,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -90,6 +91,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service import skeleton as sk
+from service.calibration import Camera
 from workers.tracker import _proposal_kernels
 from workers.tracker.colour import ColourModel
 from workers.tracker.limits import JointLimits, constrain
@@ -103,6 +105,13 @@ from workers.tracker.sampling import (
     Sampler,
     SamplingRules,
     StochasticSampler,
+)
+from workers.tracker.silhouette import (
+    FaceSplit,
+    PartSilhouette,
+    SilhouetteView,
+    hull_silhouettes,
+    vertices_moved_by,
 )
 from workers.tracker.smd import (
     ALL_FREE,
@@ -277,9 +286,9 @@ class TrackerSettings:
         a `walk_circle` leg was lost while it waited).
     arm_twists : tuple of float
         Twist starts (radians about the upper arm) for an arm whose elbow bends
-        (:meth:`Tracker.twist_arms`; default empty: off). A nearly straight arm
-        hardly shows its shoulder twist in a 4-camera hull, and the fit carries
-        a wrong twist into the bend.
+        (:meth:`Tracker.twist_arms`; empty: off). A nearly straight arm hardly
+        shows its shoulder twist in a 4-camera hull, and the fit carries a wrong
+        twist into the bend.
     arm_twist_flexion : float
         Radians; the twist starts are tried when the elbow flexion of the fit
         or the prediction exceeds this.
@@ -289,6 +298,26 @@ class TrackerSettings:
     arm_twist_straighten : bool
         Also refit the bending arm from its elbow straightened (the fit keeps
         too much flexion while a swinging arm unbends).
+    arm_twist_acceptance : {"silhouette", "hull"}
+        How a twisted start's refit is judged. ``"silhouette"`` (default): by the
+        pixels where the drawn model and the hull's projection disagree
+        (:mod:`workers.tracker.silhouette`), at a check cost of at most
+        ``arm_twist_cost_slack`` times the fit's; the twist starts then run only
+        when the tracker is given the cameras. ``"hull"``: by the arm's check cost
+        and the count of unexplained hull voxels within its reach (both must drop).
+    arm_twist_cost_slack : float
+        See ``arm_twist_acceptance``.
+    silhouette_margin : int
+        Pixels (at the silhouette scale, summed over the cameras) by which a refit's
+        mismatch must beat the fit's.
+    proposal_acceptance : {"hull", "hull+silhouette", "silhouette"}
+        How a hull or contact proposal's refit is judged, given the cameras: ``"hull"``
+        (default) by its check cost and the unexplained count (above); with
+        ``"+silhouette"`` it must also lower the silhouette mismatch by
+        ``silhouette_margin``; ``"silhouette"`` replaces the count by the mismatch.
+        Without cameras, ``"hull"``.
+    silhouette_width : int
+        Width in pixels of the largest silhouette image drawn.
     limits : JointLimits, optional
     """
 
@@ -336,10 +365,15 @@ class TrackerSettings:
     contact_cost_slack: float = 1.6
     contact_gain: float = 0.1
     contact_cooldown: int = 1
-    arm_twists: tuple[float, ...] = ()
+    arm_twists: tuple[float, ...] = (-1.0, -0.5, 0.5, 1.0)
     arm_twist_flexion: float = 0.3
-    arm_twist_every: int = 1
-    arm_twist_straighten: bool = False
+    arm_twist_every: int = 2
+    arm_twist_straighten: bool = True
+    arm_twist_acceptance: str = "silhouette"
+    arm_twist_cost_slack: float = 1.15
+    silhouette_margin: int = 20
+    silhouette_width: int = 320
+    proposal_acceptance: str = "hull"
     limits: JointLimits | None = None
 
     def __post_init__(self) -> None:
@@ -403,6 +437,17 @@ class TrackerSettings:
         object.__setattr__(self, "arm_twists", tuple(float(t) for t in self.arm_twists))
         if not all(math.isfinite(t) for t in self.arm_twists) or self.arm_twist_every < 1:
             raise ValueError("arm_twists must be finite radians and arm_twist_every >= 1")
+        if self.arm_twist_acceptance not in ("silhouette", "hull"):
+            raise ValueError(f"arm_twist_acceptance must be 'silhouette' or 'hull', "
+                             f"got {self.arm_twist_acceptance!r}")
+        if self.proposal_acceptance not in ("hull", "hull+silhouette", "silhouette"):
+            raise ValueError(f"proposal_acceptance must be 'hull', 'hull+silhouette' or "
+                             f"'silhouette', got {self.proposal_acceptance!r}")
+        if (not self.arm_twist_cost_slack >= 1.0 or self.silhouette_margin < 0
+                or self.silhouette_width < 1):
+            raise ValueError(f"arm_twist_cost_slack must be >= 1, silhouette_margin >= 0 and "
+                             f"silhouette_width >= 1, got {self.arm_twist_cost_slack}, "
+                             f"{self.silhouette_margin}, {self.silhouette_width}")
         unknown = {*self.proposal_limbs, *self.contact_limbs} - {"l_arm", "r_arm", "l_leg",
                                                                  "r_leg"}
         if unknown:
@@ -1039,6 +1084,8 @@ class Tracker:
         if s.optimizer == "smd":
             self.all_parts_optimizer = SMD(s.smd, s.limits, final_step_scale(s))
         self._fit_models: dict[float, BodyModel] = {}
+        self._splits: dict[tuple[int, str], FaceSplit] = {}
+        self._frame_views: tuple[Any, float, tuple[SilhouetteView, ...]] | None = None
         self._normals: dict[int, F64] = {}
         deterministic = s.optimizer == "lm" or s.sampling == "deterministic"
         self.sampler: Sampler = (DeterministicSampler(model, s.rules) if deterministic
@@ -1127,7 +1174,8 @@ class Tracker:
         return fitted
 
     def track(self, frame: int, voxels: Any, voxel_size: float,
-              voxel_colours: Any = None) -> FrameResult:
+              voxel_colours: Any = None, cameras: Sequence[Camera] | None = None
+              ) -> FrameResult:
         """Fit the model to one frame's surface voxels.
 
         Parameters
@@ -1139,6 +1187,10 @@ class Tracker:
             Voxel edge, metres.
         voxel_colours : ndarray of uint8, shape (M, 3), optional
             BGR colours of the voxels (used when a colour model is set).
+        cameras : sequence of Camera, optional
+            The cameras whose silhouettes made the hull: the arm twist starts judge
+            their refits by the hull's projection into them (``arm_twist_acceptance``
+            "silhouette"; without cameras those starts are not tried).
         """
         t0 = time.perf_counter()
         s = self.settings
@@ -1176,10 +1228,12 @@ class Tracker:
             params, extra = self.retry_limbs(objective, params)
             iterations += extra
         if s.hull_proposals:
-            params, extra = self.propose_limbs(objective, voxels, voxel_size, params)
+            params, extra = self.propose_limbs(objective, voxels, voxel_size, params, cameras)
             iterations += extra
-        if s.arm_twists and not self.lost_run:
-            params, extra = self.twist_arms(objective, voxels, voxel_size, params, prediction)
+        if (s.arm_twists and not self.lost_run
+                and (cameras is not None or s.arm_twist_acceptance == "hull")):
+            params, extra = self.twist_arms(objective, voxels, voxel_size, params, prediction,
+                                            cameras)
             iterations += extra
         check = objective.evaluate(params, self._check_sampler.draw(self._check_rng, ALL_PARTS))
         if check.cost > s.lost_cost or check.coverage < s.lost_coverage:
@@ -1326,7 +1380,8 @@ class Tracker:
         return count
 
     def propose_limbs(self, objective: Objective, voxels: Any, voxel_size: float,
-                      params: F64) -> tuple[F64, int]:
+                      params: F64, cameras: Sequence[Camera] | None = None
+                      ) -> tuple[F64, int]:
         """Hull-driven limb proposals (``TrackerSettings.hull_proposals``).
 
         Parameters
@@ -1339,16 +1394,21 @@ class Tracker:
             Metres.
         params : ndarray, shape (24,)
             The pose after the stages.
+        cameras : sequence of Camera, optional
+            The hull's cameras, for ``proposal_acceptance`` with a silhouette test.
 
         Returns
         -------
         params : ndarray, shape (24,)
             The pose with every limb whose proposal was accepted replaced (its
-            check cost and the count of unexplained voxels both lower).
+            check cost and the count of unexplained voxels both lower, or as
+            ``proposal_acceptance`` says).
         iterations : int
             Iterations spent on the refits.
         """
         s = self.settings
+        judge = s.proposal_acceptance if cameras is not None else "hull"
+        full_hull = voxels
         wanted = {*s.proposal_limbs, *(_partner(n) for n in s.proposal_limbs)}
         # A contact limb's cost is computed only when its proposal gets as far as a refit.
         costs = {limb.name: self.limb_cost(objective, params, limb)
@@ -1447,7 +1507,16 @@ class Tracker:
             if limit is not None:
                 after = self.unexplained(voxels, voxel_size, res.params)
                 after_count = int(np.count_nonzero(after))
-                if after_count < limit:
+                # "silhouette": the cost test of the limit only, then the drawn model.
+                passes = after_count < limit or judge == "silhouette"
+                if passes and judge != "hull":
+                    assert cameras is not None
+                    drawn = PartSilhouette(self._views(full_hull, voxel_size, cameras),
+                                           self.fit_model(voxel_size), params,
+                                           self._face_split(limb, voxel_size))
+                    passes = (drawn.mismatch(res.params)
+                              < drawn.mismatch(params) - s.silhouette_margin)
+                if passes:
                     accepted = True
                     self.proposals_accepted += 1
                     params, unexplained, count = res.params, after, after_count
@@ -1459,7 +1528,8 @@ class Tracker:
         return params, iterations
 
     def twist_arms(self, objective: Objective, voxels: Any, voxel_size: float,
-                   params: F64, prediction: F64) -> tuple[F64, int]:
+                   params: F64, prediction: F64,
+                   cameras: Sequence[Camera] | None = None) -> tuple[F64, int]:
         """Refit a bending arm from its shoulder twisted (``TrackerSettings.arm_twists``).
 
         An arm whose elbow flexion (fit or prediction) exceeds ``arm_twist_flexion``
@@ -1479,20 +1549,30 @@ class Tracker:
             The pose after the stages.
         prediction : ndarray, shape (24,)
             The frame's start (its elbow flexion also triggers).
+        cameras : sequence of Camera, optional
+            Needed by the ``"silhouette"`` acceptance (the hull's projection is drawn
+            once per frame, when an arm first triggers).
 
         Returns
         -------
         params : ndarray, shape (24,)
-            The pose with an arm replaced when a twisted start's refit lowers both
-            the arm's check cost and the count of unexplained hull voxels within
-            the arm's reach (both directions: a one-way cost is met by a forearm
-            lying in the torso's voxels while the true forearm's stay unexplained).
+            The pose with an arm replaced by the best refit that ``arm_twist_acceptance``
+            accepts: "silhouette", the fewest pixels where the drawn model and the hull's
+            projection disagree, at least ``silhouette_margin`` fewer than the fit's, at
+            a check cost within ``arm_twist_cost_slack`` of the fit's; "hull", a lower
+            check cost and a lower count of unexplained hull voxels within the arm's reach
+            (both directions: a one-way cost is met by a forearm lying in the torso's
+            voxels while the true forearm's stay unexplained).
         iterations : int
             Iterations spent on the refits.
         """
         s = self.settings
         iterations = 0
         v = np.asarray(voxels, dtype=np.float64)
+        by_silhouette = s.arm_twist_acceptance == "silhouette"
+        if by_silhouette and cameras is None:
+            raise ValueError("arm_twist_acceptance 'silhouette' needs the hull's cameras")
+
         for limb in LIMBS[:2]:
             flexion = max(params[limb.hinge], prediction[limb.hinge])
             if flexion < s.arm_twist_flexion:
@@ -1502,10 +1582,19 @@ class Tracker:
             self._bent_frames[limb.name] = bent + 1
             if bent % s.arm_twist_every:
                 continue
-            region = v[self._proposal_region(v, voxel_size, params, {limb.name})
-                       & self._side_of_body(v, params, 1.0 if limb.name[0] == "r" else -1.0)]
-            best_cost = self.limb_cost(objective, params, limb)
-            best_count = int(np.count_nonzero(self.unexplained(region, voxel_size, params)))
+            fit_cost = best_cost = self.limb_cost(objective, params, limb)
+            if by_silhouette:
+                assert cameras is not None
+                drawn = PartSilhouette(self._views(voxels, voxel_size, cameras),
+                                       self.fit_model(voxel_size), params,
+                                       self._face_split(limb, voxel_size))
+                best_count = drawn.mismatch(params) - s.silhouette_margin
+            else:
+                region = v[self._proposal_region(v, voxel_size, params, {limb.name})
+                           & self._side_of_body(v, params,
+                                                1.0 if limb.name[0] == "r" else -1.0)]
+                best_count = int(np.count_nonzero(self.unexplained(region, voxel_size,
+                                                                   params)))
             rotation = sk.rotation_matrix(params[limb.ball])
             best = params
             self.twists_tried += 1
@@ -1525,15 +1614,41 @@ class Tracker:
                                               self.rng, s.retry_iterations)
                 iterations += res.iterations
                 cost = self.limb_cost(objective, res.params, limb)
-                if cost >= best_cost:
-                    continue
-                count = int(np.count_nonzero(self.unexplained(region, voxel_size, res.params)))
+                if by_silhouette:
+                    if cost > s.arm_twist_cost_slack * fit_cost:
+                        continue
+                    count = drawn.mismatch(res.params)
+                else:
+                    if cost >= best_cost:
+                        continue
+                    count = int(np.count_nonzero(self.unexplained(region, voxel_size,
+                                                                  res.params)))
                 if count < best_count:
                     best, best_cost, best_count = res.params, cost, count
             if best is not params:
                 self.twists_accepted += 1
                 params = best
         return params, iterations
+
+    def _views(self, voxels: Any, voxel_size: float,
+               cameras: Sequence[Camera]) -> tuple[SilhouetteView, ...]:
+        """The hull drawn into its cameras (once per hull, when first needed)."""
+        cached = self._frame_views
+        # The cache holds the hull itself, so its id cannot be another array's meanwhile.
+        if cached is None or cached[0] is not voxels or cached[1] != voxel_size:
+            cached = self._frame_views = (voxels, voxel_size, hull_silhouettes(
+                cameras, voxels, voxel_size, self.settings.silhouette_width))
+        return cached[2]
+
+    def _face_split(self, limb: Limb, voxel_size: float) -> FaceSplit:
+        """The fitted surface's faces split by the limb's moving vertices (cached per model)."""
+        model = self.fit_model(voxel_size)
+        key = (id(model), limb.name)
+        split = self._splits.get(key)
+        if split is None:
+            split = self._splits[key] = FaceSplit.of(
+                model, vertices_moved_by(model, model.build_params, limb.free))
+        return split
 
     def _update_colour(self, limbs: OptimiseResult, torso: OptimiseResult,
                        voxel_colours: Any) -> None:

@@ -1,0 +1,239 @@
+"""The silhouette test of limb hypotheses (workers/tracker/silhouette.py).
+
+The kernels are compared with slow, obviously correct references: every pixel centre tested
+against every triangle by its barycentric coordinates, every pixel against every square.
+The limb scoring (fixed faces drawn once, the moving ones per pose) is compared with drawing
+the whole mesh at the scored pose; the hull's projection with the mesh's own silhouette.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service import skeleton as sk
+from service.calibration import Camera
+from workers.tracker.model import BodyModel
+from workers.tracker.silhouette import (
+    FaceSplit,
+    PartSilhouette,
+    SilhouetteView,
+    fill_squares,
+    fill_triangles,
+    hull_silhouettes,
+    vertices_moved_by,
+    view_shape,
+)
+from workers.tracker.tracker import LIMBS
+
+VOXEL = 0.04
+
+
+@pytest.fixture(scope="module")
+def model() -> BodyModel:
+    return BodyModel()
+
+
+def ring(n: int = 4, radius: float = 3.5, size: tuple[int, int] = (320, 240)) -> list[Camera]:
+    """Cameras on a circle around the origin, 1.6 m up, looking at the body's middle."""
+    cams = []
+    for k in range(n):
+        a = 2 * math.pi * k / n + 0.3
+        cams.append(Camera.look_at(f"cam{k}", (radius * math.cos(a), radius * math.sin(a), 1.6),
+                                   (0.0, 0.0, 0.9), size=size, focal=0.9 * size[0]))
+    return cams
+
+
+def reference_triangles(pixels: np.ndarray, faces: np.ndarray, shape: tuple[int, int]
+                        ) -> np.ndarray:
+    out = np.zeros(shape, dtype=bool)
+    for a, b, c in faces:
+        (x0, y0), (x1, y1), (x2, y2) = pixels[a], pixels[b], pixels[c]
+        if not np.all(np.isfinite([x0, y0, x1, y1, x2, y2])):
+            continue
+        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if area == 0:
+            continue
+        for y in range(shape[0]):
+            for x in range(shape[1]):
+                w0 = ((x1 - x) * (y2 - y) - (x2 - x) * (y1 - y)) / area
+                w1 = ((x2 - x) * (y0 - y) - (x0 - x) * (y2 - y)) / area
+                w2 = 1.0 - w0 - w1
+                if w0 >= 0 and w1 >= 0 and w2 >= -1e-12:
+                    out[y, x] = True
+    return out
+
+
+def test_triangles_match_the_per_pixel_reference() -> None:
+    rng = np.random.default_rng(3)
+    shape = (23, 31)
+    pixels = rng.uniform(-8.0, 38.0, size=(40, 2))
+    pixels[5] = np.nan                                   # behind the camera
+    pixels[7] = pixels[8]                                # a degenerate triangle below
+    faces = rng.integers(0, 40, size=(25, 3))
+    faces[0] = (5, 1, 2)
+    faces[1] = (7, 8, 3)
+    faces[2] = (7, 8, 8)
+    got = fill_triangles(pixels, faces, np.zeros(shape, dtype=bool))
+    np.testing.assert_array_equal(got, reference_triangles(pixels, faces, shape))
+    assert 0 < got.sum() < got.size
+    # Pixels already set stay set; integer vertices on pixel centres include the edges.
+    out = np.zeros((5, 5), dtype=bool)
+    out[4, 4] = True
+    fill_triangles([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]], [[0, 1, 2]], out)
+    assert out[4, 4] and out[0, 0] and out[0, 3] and out[3, 0] and out[1, 2]
+    assert not out[2, 2] and out.sum() == 11
+
+
+def test_squares_match_the_per_pixel_reference() -> None:
+    rng = np.random.default_rng(4)
+    shape = (20, 26)
+    centres = rng.uniform(-4.0, 30.0, size=(30, 2))
+    half = rng.uniform(0.0, 4.0, size=30)
+    centres[3] = (np.inf, 2.0)
+    got = fill_squares(centres, half, np.zeros(shape, dtype=bool))
+    ys, xs = np.mgrid[0:shape[0], 0:shape[1]]
+    want = np.zeros(shape, dtype=bool)
+    for (cx, cy), r in zip(centres, half, strict=True):
+        if np.isfinite(cx + cy):
+            want |= (np.abs(xs - cx) <= r) & (np.abs(ys - cy) <= r)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_inputs_are_validated() -> None:
+    image = np.zeros((4, 4), dtype=bool)
+    with pytest.raises(ValueError, match="pixels must have shape"):
+        fill_triangles(np.zeros((3, 3)), [[0, 1, 2]], image)
+    with pytest.raises(ValueError, match="faces index outside"):
+        fill_triangles(np.zeros((3, 2)), [[0, 1, 3]], image)
+    with pytest.raises(ValueError, match="faces must be integers"):
+        fill_triangles(np.zeros((3, 2)), [[0.0, 1.0, 2.0]], image)
+    with pytest.raises(ValueError, match="2-D bool"):
+        fill_triangles(np.zeros((3, 2)), [[0, 1, 2]], np.zeros((4, 4), np.uint8))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        fill_squares(np.zeros((1, 2)), [1.0], np.zeros((4, 8), dtype=bool)[:, ::2])
+    with pytest.raises(ValueError, match="half_sizes must have shape"):
+        fill_squares(np.zeros((2, 2)), [1.0], image)
+    with pytest.raises(ValueError, match=">= 0 pixels"):
+        fill_squares(np.zeros((1, 2)), [-1.0], image)
+    with pytest.raises(ValueError, match="voxel_size"):
+        hull_silhouettes(ring(1), np.zeros((1, 3)), 0.0)
+    with pytest.raises(ValueError, match="voxels must be finite"):
+        hull_silhouettes(ring(1), [[0.0, 0.0, np.nan]], VOXEL)
+    with pytest.raises(ValueError, match="max_width"):
+        view_shape(ring(1)[0], 0)
+
+
+def test_projection_kernel_equals_the_camera_s_own() -> None:
+    rng = np.random.default_rng(5)
+    base = ring(1)[0]
+    for distortions in ((0.0,) * 5, (-0.21, 0.07, 0.001, -0.002, 0.01),
+                        (0.1, -0.05, 0.002, 0.001, 0.003, 0.02, -0.01, 0.004)):
+        cam = Camera(base.name, base.size, base.matrix, distortions, base.rotation,
+                     base.translation)
+        view = SilhouetteView(cam, 0.25, np.zeros((60, 80), dtype=bool))
+        points = rng.uniform(-1.5, 1.5, size=(200, 3)) + np.array([0.0, 0.0, 1.0])
+        points[:3] = cam.center + 2.0 * (cam.center - (0.0, 0.0, 0.9))   # behind it
+        pixels, depth = view.project(points)
+        want = cam.project(points)
+        np.testing.assert_allclose(pixels, (want + 0.5) * 0.25 - 0.5, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(depth, cam.world_to_camera(points)[:, 2], atol=1e-12)
+        assert np.isnan(pixels[:3]).all() and (depth[:3] < 0).all()
+    with pytest.raises(ValueError, match="points_world must have shape"):
+        view.project(np.zeros((3, 2)))
+
+
+def test_view_scale_keeps_pixel_centres() -> None:
+    cam = ring(1, size=(320, 240))[0]
+    scale, shape = view_shape(cam, 160)
+    assert scale == 0.5 and shape == (120, 160)
+    view = SilhouetteView(cam, scale, np.zeros(shape, dtype=bool))
+    point = np.array([[0.1, -0.2, 1.0]])
+    full = cam.project(point)
+    # Image pixels 0 and 1 are silhouette pixel 0: their centres sit at -0.25 and +0.25.
+    np.testing.assert_allclose(view.pixels(point), (full + 0.5) * 0.5 - 0.5)
+    assert view_shape(cam, 1000) == (1.0, (240, 320))
+
+
+def _draw(views: list[SilhouetteView] | tuple[SilhouetteView, ...], model: BodyModel,
+          params: np.ndarray) -> list[np.ndarray]:
+    posed = model.skin(params)
+    return [fill_triangles(v.pixels(posed), model.faces, np.zeros_like(v.mask)) for v in views]
+
+
+def test_hull_projection_covers_the_body_it_was_voxelised_from(model: BodyModel) -> None:
+    params = sk.spread_arms_params((0.0, 0.0, 0.4))
+    surface = model.skin(params)
+    cells = np.unique(np.floor(surface / VOXEL).astype(np.int64), axis=0)
+    voxels = (cells + 0.5) * VOXEL
+    views = hull_silhouettes(ring(), voxels, VOXEL, max_width=160)
+    assert [v.mask.shape for v in views] == [(120, 160)] * 4
+    for view, drawn in zip(views, _draw(views, model, params), strict=True):
+        # Every pixel of the mesh's own silhouette is in the hull's (the voxels hold the
+        # surface), and the hull's adds no more than its half-voxel rim.
+        assert np.count_nonzero(drawn & ~view.mask) <= 0.01 * drawn.sum()
+        iou = np.count_nonzero(drawn & view.mask) / np.count_nonzero(drawn | view.mask)
+        assert 0.6 < iou < 0.95
+    assert not hull_silhouettes(ring(), np.zeros((0, 3)), VOXEL)[0].mask.any()
+
+
+def test_moved_vertices_are_the_limbs(model: BodyModel) -> None:
+    params = sk.spread_arms_params((0.0, 0.0, 0.0))
+    arm = next(limb for limb in LIMBS if limb.name == "l_arm")
+    moving = vertices_moved_by(model, params, arm.free)
+    rest = model.skin(params)
+    hand = model.vertices_of_part("l_hand")
+    assert moving[hand].all() and not moving[model.vertices_of_part("r_hand")].any()
+    assert not moving[model.vertices_of_part("head")].any()
+    # The definition: the others stay where they are under any change of the arm.
+    moved = params.copy()
+    moved[arm.free] += np.random.default_rng(0).uniform(-0.7, 0.7, size=arm.free.sum())
+    np.testing.assert_allclose(model.skin(moved)[~moving], rest[~moving], atol=1e-9)
+    with pytest.raises(ValueError, match="shape"):
+        vertices_moved_by(model, params[:5], arm.free)
+
+
+def test_part_scoring_equals_drawing_the_whole_mesh(model: BodyModel) -> None:
+    params = sk.spread_arms_params((0.1, -0.2, 0.3))
+    arm = next(limb for limb in LIMBS if limb.name == "r_arm")
+    rng = np.random.default_rng(7)
+    silhouettes = [SilhouetteView(c, 0.5, rng.random((120, 160)) < 0.3) for c in ring()]
+    drawn = PartSilhouette(silhouettes, model, params,
+                           FaceSplit.of(model, vertices_moved_by(model, params, arm.free)))
+    for _ in range(3):
+        pose = params.copy()
+        pose[arm.free] += rng.uniform(-0.8, 0.8, size=arm.free.sum())
+        want = sum(int(np.count_nonzero(image != view.mask))
+                   for image, view in zip(_draw(silhouettes, model, pose), silhouettes,
+                                          strict=True))
+        assert drawn.mismatch(pose) == want
+    with pytest.raises(ValueError, match="one flag per vertex"):
+        FaceSplit.of(model, np.zeros(3, dtype=bool))
+
+
+def test_one_sided_drawing_of_the_closed_mesh_is_its_silhouette(model: BodyModel) -> None:
+    # Half the faces (one winding in the image) draw the same silhouette as all of them,
+    # in any pose and view: the mesh is closed and consistently wound.
+    rng = np.random.default_rng(11)
+    for k in range(3):
+        params = sk.spread_arms_params((0.2 * k, -0.1, 1.0 * k))
+        params[6:] += rng.uniform(-0.5, 0.5, size=18)
+        posed = model.skin(params)
+        for cam in ring(3, size=(320, 240)):
+            view = SilhouetteView(cam, 1.0, np.zeros((240, 320), dtype=bool))
+            pixels = view.pixels(posed)
+            both = fill_triangles(pixels, model.faces, np.zeros_like(view.mask))
+            one = fill_triangles(pixels, model.faces, np.zeros_like(view.mask), one_sided=True)
+            assert both.sum() > 1000
+            np.testing.assert_array_equal(one, both)
+    # On an arbitrary triangle soup it is the positively wound triangles only.
+    pixels = rng.uniform(-2.0, 22.0, size=(30, 2))
+    faces = rng.integers(0, 30, size=(20, 3))
+    a, b, c = pixels[faces[:, 0]], pixels[faces[:, 1]], pixels[faces[:, 2]]
+    positive = ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) > 0
+    np.testing.assert_array_equal(
+        fill_triangles(pixels, faces, np.zeros((20, 20), dtype=bool), one_sided=True),
+        reference_triangles(pixels, faces[positive], (20, 20)))
