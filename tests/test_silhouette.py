@@ -9,6 +9,7 @@ the whole mesh at the scored pose; the hull's projection with the mesh's own sil
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -237,3 +238,25 @@ def test_one_sided_drawing_of_the_closed_mesh_is_its_silhouette(model: BodyModel
     np.testing.assert_array_equal(
         fill_triangles(pixels, faces, np.zeros((20, 20), dtype=bool), one_sided=True),
         reference_triangles(pixels, faces[positive], (20, 20)))
+
+
+def test_tracker_warm_up_draws_silhouettes(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The tracker process warms up before its first hull; with the rig that includes the
+    # twist starts' drawing, so its first bent-arm frame does not pay numba's loading.
+    from service.calibration import Rig
+    from workers.tracker import tracker as tracker_module
+    from workers.tracker.pipeline import PipelineSettings
+    from workers.tracker.process import warm_up
+
+    drawn: list[int] = []
+    original = tracker_module.hull_silhouettes
+
+    def spy(cameras: Any, *args: Any, **kwargs: Any) -> Any:
+        drawn.append(len(cameras))
+        return original(cameras, *args, **kwargs)
+
+    monkeypatch.setattr(tracker_module, "hull_silhouettes", spy)
+    warm_up(PipelineSettings(), VOXEL)
+    assert drawn == []
+    warm_up(PipelineSettings(), VOXEL, Rig(ring()))
+    assert drawn and set(drawn) == {4}

@@ -70,25 +70,29 @@ def lower_thread_priority(increment: int = INIT_NICENESS) -> None:
         pass
 
 
-def warm_up(settings: PipelineSettings, voxel_size: float) -> None:
+def warm_up(settings: PipelineSettings, voxel_size: float, rig: Rig | None = None) -> None:
     """Compile the tracking kernels on a hull voxelised from the model itself.
 
     Loading numba's cached code otherwise lands on the first tracked frames. (The
     initialisation is not warmed up: it costs seconds every time, compiled or not.) Uses
-    its own generator, so the real run's random draws are untouched.
+    its own generator, so the real run's random draws are untouched. With the rig, an
+    elbow is bent so that the arm twist starts draw silhouettes (their kernels too).
     """
     from service.skeleton import spread_arms_params
     from workers.tracker.model import BodyModel
+    from workers.tracker.tracker import LIMBS
 
     model = BodyModel()
     surface = np.flatnonzero(model.surface_mask)
     params = spread_arms_params()
+    params[LIMBS[1].hinge] = 1.0
     cells = np.unique(np.floor(model.skin(params, surface) / voxel_size).astype(np.int64),
                       axis=0)
     voxels = ((cells + 0.5) * voxel_size).astype(np.float32)
     tracker = Tracker(model, params, settings.tracker, np.random.default_rng(0))
+    cameras = list(rig.values()) if rig is not None else None
     for frame in range(2):
-        tracker.track(frame, voxels, voxel_size)
+        tracker.track(frame, voxels, voxel_size, cameras=cameras)
 
 
 def log_refit(stream: FrameTracker) -> None:
@@ -161,7 +165,7 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
 
             grid = VoxelGrid(config.volume.min, config.volume.max, config.volume.resolution)
             try:
-                warm_up(settings, float(grid.voxel_size))
+                warm_up(settings, float(grid.voxel_size), rig)
             except Exception as exc:  # a failed warm-up only costs time on the first frame
                 log("tracker", f"warm-up failed: {exc}", 4)
         rt.heartbeat.beat("ready")
