@@ -24,6 +24,7 @@ from workers.tracker.silhouette import (
     fill_squares,
     fill_triangles,
     hull_silhouettes,
+    spread_cameras,
     vertices_moved_by,
     view_shape,
 )
@@ -260,3 +261,19 @@ def test_tracker_warm_up_draws_silhouettes(monkeypatch: pytest.MonkeyPatch) -> N
     assert drawn == []
     warm_up(PipelineSettings(), VOXEL, Rig(ring()))
     assert drawn and set(drawn) == {4}
+
+
+def test_spread_cameras_pick_the_most_different_directions() -> None:
+    eight = ring(8)
+    # Every other camera of a ring of 8 is the most spread set of 4 (any such set is).
+    chosen = spread_cameras(eight, 4)
+    assert [c.name for c in chosen] == ["cam0", "cam2", "cam4", "cam6"]
+    assert [c.name for c in spread_cameras(eight, 2)] == ["cam0", "cam4"]
+    assert spread_cameras(eight[:3], 4) == eight[:3]
+    # A camera beside another adds least: of three close ones and one opposite, the
+    # opposite one is taken second.
+    near = [Camera.look_at(f"n{k}", (3.0, 0.1 * k, 1.6), (0.0, 0.0, 0.9)) for k in range(3)]
+    far = Camera.look_at("far", (-3.0, 0.0, 1.6), (0.0, 0.0, 0.9))
+    assert [c.name for c in spread_cameras([*near, far], 2)] == ["n0", "far"]
+    with pytest.raises(ValueError, match="count"):
+        spread_cameras(eight, 0)

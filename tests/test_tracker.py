@@ -740,6 +740,6 @@ def test_arm_twist_settings_are_validated() -> None:
     with pytest.raises(ValueError, match="arm_twist_acceptance"):
         TrackerSettings(arm_twist_acceptance="masks")
     for bad in ({"arm_twist_cost_slack": 0.9}, {"silhouette_margin": -1},
-                {"silhouette_width": 0}):
+                {"silhouette_width": 0}, {"silhouette_cameras": 0}):
         with pytest.raises(ValueError, match="silhouette_width"):
             TrackerSettings(**bad)

@@ -171,6 +171,37 @@ def view_shape(camera: Camera, max_width: int) -> tuple[float, tuple[int, int]]:
     return scale, (max(1, round(height * scale)), max(1, round(width * scale)))
 
 
+def spread_cameras(cameras: Sequence[Camera], count: int) -> list[Camera]:
+    """At most ``count`` of the cameras, looking from directions as different as possible.
+
+    Greedy farthest-point selection on the optical axes (the third row of ``R``): the
+    first camera, then each time the one whose smallest angle to those chosen is largest.
+    Deterministic; keeps the cameras' order.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+    count : int
+        >= 1.
+
+    Returns
+    -------
+    list of Camera
+    """
+    if count < 1:
+        raise ValueError(f"count must be a positive number of cameras, got {count}")
+    if len(cameras) <= count:
+        return list(cameras)
+    axes = np.array([c.R[2] for c in cameras])
+    chosen = [0]
+    closest = axes @ axes[0]            # cosine to the nearest chosen axis
+    while len(chosen) < count:
+        k = int(np.argmin(np.where(np.isin(np.arange(len(cameras)), chosen), np.inf, closest)))
+        chosen.append(k)
+        closest = np.maximum(closest, axes @ axes[k])
+    return [cameras[k] for k in sorted(chosen)]
+
+
 def hull_silhouettes(cameras: Sequence[Camera], voxels: Any, voxel_size: float,
                      max_width: int = 160) -> tuple[SilhouetteView, ...]:
     """The hull's projection into each camera: its surface voxels as squares.
@@ -330,4 +361,4 @@ class PartSilhouette:
 
 
 __all__ = ["FaceSplit", "PartSilhouette", "SilhouetteView", "fill_squares", "fill_triangles",
-           "hull_silhouettes", "vertices_moved_by", "view_shape"]
+           "hull_silhouettes", "spread_cameras", "vertices_moved_by", "view_shape"]

@@ -111,6 +111,7 @@ from workers.tracker.silhouette import (
     PartSilhouette,
     SilhouetteView,
     hull_silhouettes,
+    spread_cameras,
     vertices_moved_by,
 )
 from workers.tracker.smd import (
@@ -318,6 +319,10 @@ class TrackerSettings:
         Without cameras, ``"hull"``.
     silhouette_width : int
         Width in pixels of the largest silhouette image drawn.
+    silhouette_cameras : int
+        At most this many of the hull's cameras are drawn into, the most different
+        directions (:func:`workers.tracker.silhouette.spread_cameras`): the cost goes
+        with the cameras, and 4 already see what ghost volume hides.
     limits : JointLimits, optional
     """
 
@@ -373,6 +378,7 @@ class TrackerSettings:
     arm_twist_cost_slack: float = 1.15
     silhouette_margin: int = 20
     silhouette_width: int = 320
+    silhouette_cameras: int = 4
     proposal_acceptance: str = "hull"
     limits: JointLimits | None = None
 
@@ -444,10 +450,11 @@ class TrackerSettings:
             raise ValueError(f"proposal_acceptance must be 'hull', 'hull+silhouette' or "
                              f"'silhouette', got {self.proposal_acceptance!r}")
         if (not self.arm_twist_cost_slack >= 1.0 or self.silhouette_margin < 0
-                or self.silhouette_width < 1):
-            raise ValueError(f"arm_twist_cost_slack must be >= 1, silhouette_margin >= 0 and "
-                             f"silhouette_width >= 1, got {self.arm_twist_cost_slack}, "
-                             f"{self.silhouette_margin}, {self.silhouette_width}")
+                or self.silhouette_width < 1 or self.silhouette_cameras < 1):
+            raise ValueError(f"arm_twist_cost_slack must be >= 1, silhouette_margin >= 0, "
+                             f"silhouette_width and silhouette_cameras >= 1, got "
+                             f"{self.arm_twist_cost_slack}, {self.silhouette_margin}, "
+                             f"{self.silhouette_width}, {self.silhouette_cameras}")
         unknown = {*self.proposal_limbs, *self.contact_limbs} - {"l_arm", "r_arm", "l_leg",
                                                                  "r_leg"}
         if unknown:
@@ -1636,8 +1643,9 @@ class Tracker:
         cached = self._frame_views
         # The cache holds the hull itself, so its id cannot be another array's meanwhile.
         if cached is None or cached[0] is not voxels or cached[1] != voxel_size:
+            chosen = spread_cameras(cameras, self.settings.silhouette_cameras)
             cached = self._frame_views = (voxels, voxel_size, hull_silhouettes(
-                cameras, voxels, voxel_size, self.settings.silhouette_width))
+                chosen, voxels, voxel_size, self.settings.silhouette_width))
         return cached[2]
 
     def _face_split(self, limb: Limb, voxel_size: float) -> FaceSplit:
