@@ -311,12 +311,12 @@ class TrackerSettings:
     silhouette_margin : int
         Pixels (at the silhouette scale, summed over the cameras) by which a refit's
         mismatch must beat the fit's.
-    proposal_acceptance : {"hull", "hull+silhouette", "silhouette"}
-        How a hull or contact proposal's refit is judged, given the cameras: ``"hull"``
-        (default) by its check cost and the unexplained count (above); with
-        ``"+silhouette"`` it must also lower the silhouette mismatch by
-        ``silhouette_margin``; ``"silhouette"`` replaces the count by the mismatch.
-        Without cameras, ``"hull"``.
+    proposal_acceptance : {"silhouette", "hull", "hull+silhouette"}
+        How a hull or contact proposal's refit is judged, given the cameras:
+        ``"silhouette"`` (default) by its check cost (``proposal_count_limit``'s cost
+        test) and a silhouette mismatch lower by ``silhouette_margin`` than the fit's;
+        ``"hull"`` by its check cost and the unexplained count (above);
+        ``"hull+silhouette"`` by all three. Without cameras, ``"hull"``.
     silhouette_width : int
         Width in pixels of the largest silhouette image drawn.
     silhouette_cameras : int
@@ -379,7 +379,7 @@ class TrackerSettings:
     silhouette_margin: int = 20
     silhouette_width: int = 320
     silhouette_cameras: int = 4
-    proposal_acceptance: str = "hull"
+    proposal_acceptance: str = "silhouette"
     limits: JointLimits | None = None
 
     def __post_init__(self) -> None:
