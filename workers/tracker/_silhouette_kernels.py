@@ -15,6 +15,37 @@ from numba import njit
 
 
 @njit(cache=True)
+def _triangle(pixels: np.ndarray, faces: np.ndarray, f: int, height: int, width: int,
+              one_sided: bool) -> tuple[bool, float, float, float, float, float, float, float,
+                                        int, int, int, int]:
+    """Face ``f``'s corners, 1 / signed area and pixel box (first: whether to draw it)."""
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    x0, y0 = pixels[a, 0], pixels[a, 1]
+    x1, y1 = pixels[b, 0], pixels[b, 1]
+    x2, y2 = pixels[c, 0], pixels[c, 1]
+    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    draw = (math.isfinite(x0 + y0) and math.isfinite(x1 + y1) and math.isfinite(x2 + y2)
+            and area != 0.0 and not (one_sided and area < 0.0))
+    if not draw:
+        return False, x0, y0, x1, y1, x2, y2, 0.0, 0, -1, 0, -1
+    return (True, x0, y0, x1, y1, x2, y2, 1.0 / area,
+            max(math.ceil(min(x0, min(x1, x2))), 0),
+            min(math.floor(max(x0, max(x1, x2))), width - 1),
+            max(math.ceil(min(y0, min(y1, y2))), 0),
+            min(math.floor(max(y0, max(y1, y2))), height - 1))
+
+
+@njit(cache=True)
+def _covers(x0: float, y0: float, x1: float, y1: float, x2: float, y2: float, inv: float,
+            x: float, y: float) -> bool:
+    """Whether (x, y) lies in the triangle (edges included): its barycentric weights."""
+    # The sign of the area drops out through ``inv``.
+    w0 = ((x1 - x) * (y2 - y) - (x2 - x) * (y1 - y)) * inv
+    w1 = ((x2 - x) * (y0 - y) - (x0 - x) * (y2 - y)) * inv
+    return w0 >= 0.0 and w1 >= 0.0 and w0 + w1 <= 1.0
+
+
+@njit(cache=True)
 def fill_triangles(pixels: np.ndarray, faces: np.ndarray, out: np.ndarray,
                    one_sided: bool = False) -> None:
     """Set ``out`` (H, W) bool where a pixel centre lies in a triangle of ``faces``.
@@ -27,26 +58,13 @@ def fill_triangles(pixels: np.ndarray, faces: np.ndarray, out: np.ndarray,
     """
     height, width = out.shape
     for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        x0, y0 = pixels[a, 0], pixels[a, 1]
-        x1, y1 = pixels[b, 0], pixels[b, 1]
-        x2, y2 = pixels[c, 0], pixels[c, 1]
-        if not (math.isfinite(x0 + y0) and math.isfinite(x1 + y1) and math.isfinite(x2 + y2)):
+        draw, x0, y0, x1, y1, x2, y2, inv, lo_x, hi_x, lo_y, hi_y = _triangle(
+            pixels, faces, f, height, width, one_sided)
+        if not draw:
             continue
-        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-        if area == 0.0 or (one_sided and area < 0.0):
-            continue
-        lo_x = max(math.ceil(min(x0, min(x1, x2))), 0)
-        hi_x = min(math.floor(max(x0, max(x1, x2))), width - 1)
-        lo_y = max(math.ceil(min(y0, min(y1, y2))), 0)
-        hi_y = min(math.floor(max(y0, max(y1, y2))), height - 1)
-        inv = 1.0 / area
         for y in range(lo_y, hi_y + 1):
             for x in range(lo_x, hi_x + 1):
-                # Barycentric weights of the pixel centre; the sign of the area drops out.
-                w0 = ((x1 - x) * (y2 - y) - (x2 - x) * (y1 - y)) * inv
-                w1 = ((x2 - x) * (y0 - y) - (x0 - x) * (y2 - y)) * inv
-                if w0 >= 0.0 and w1 >= 0.0 and w0 + w1 <= 1.0:
+                if _covers(x0, y0, x1, y1, x2, y2, inv, x, y):
                     out[y, x] = True
 
 
@@ -96,32 +114,19 @@ def mismatch_change(base: np.ndarray, pixels: np.ndarray, faces: np.ndarray,
     change = 0
     top = 0
     for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        x0, y0 = pixels[a, 0], pixels[a, 1]
-        x1, y1 = pixels[b, 0], pixels[b, 1]
-        x2, y2 = pixels[c, 0], pixels[c, 1]
-        if not (math.isfinite(x0 + y0) and math.isfinite(x1 + y1) and math.isfinite(x2 + y2)):
+        draw, x0, y0, x1, y1, x2, y2, inv, lo_x, hi_x, lo_y, hi_y = _triangle(
+            pixels, faces, f, height, width, False)
+        if not draw:
             continue
-        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-        if area == 0.0:
-            continue
-        lo_x = max(math.ceil(min(x0, min(x1, x2))), 0)
-        hi_x = min(math.floor(max(x0, max(x1, x2))), width - 1)
-        lo_y = max(math.ceil(min(y0, min(y1, y2))), 0)
-        hi_y = min(math.floor(max(y0, max(y1, y2))), height - 1)
-        inv = 1.0 / area
         for y in range(lo_y, hi_y + 1):
             for x in range(lo_x, hi_x + 1):
-                if visited[y, x]:
+                if visited[y, x] or not _covers(x0, y0, x1, y1, x2, y2, inv, x, y):
                     continue
-                w0 = ((x1 - x) * (y2 - y) - (x2 - x) * (y1 - y)) * inv
-                w1 = ((x2 - x) * (y0 - y) - (x0 - x) * (y2 - y)) * inv
-                if w0 >= 0.0 and w1 >= 0.0 and w0 + w1 <= 1.0:
-                    visited[y, x] = True
-                    stack[top] = y * width + x
-                    top += 1
-                    if not base[y, x]:
-                        change += -1 if silhouette[y, x] else 1
+                visited[y, x] = True
+                stack[top] = y * width + x
+                top += 1
+                if not base[y, x]:
+                    change += -1 if silhouette[y, x] else 1
     for k in range(top):
         visited[stack[k] // width, stack[k] % width] = False
     return change
