@@ -719,14 +719,15 @@ def test_twist_starts_recover_a_bent_arm_in_the_wrong_plane(model: BodyModel,
             tracker.twist_arms(objective, voxels, VOXEL, wrong, wrong)
 
 
-def test_silhouette_twists_run_only_with_the_cameras(model: BodyModel) -> None:
+def test_silhouette_twists_run_only_with_few_cameras(model: BodyModel) -> None:
     # By default the twist starts are judged by the hull's projection; without the
     # cameras track() does not try them (and needs nothing it was not given).
     arm = next(limb for limb in LIMBS if limb.name == "r_arm")
     truth = sk.spread_arms_params((0.0, 0.0, 0.0))
     truth[arm.hinge] = 1.0
     voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
-    for cameras, tried in ((None, 0), (_ring(), 1)):
+    # With more cameras than arm_twist_max_cameras (8 > 5) they are not tried either.
+    for cameras, tried in ((None, 0), (_ring(), 1), (_ring(8), 0)):
         tracker = Tracker(model, truth, TrackerSettings(), rng=np.random.default_rng(1))
         r = tracker.track(1, voxels, VOXEL, cameras=cameras)
         assert not r.lost and tracker.twists_tried == tried
@@ -740,6 +741,7 @@ def test_arm_twist_settings_are_validated() -> None:
     with pytest.raises(ValueError, match="arm_twist_acceptance"):
         TrackerSettings(arm_twist_acceptance="masks")
     for bad in ({"arm_twist_cost_slack": 0.9}, {"silhouette_margin": -1},
-                {"silhouette_width": 0}, {"silhouette_cameras": 0}):
+                {"silhouette_width": 0}, {"silhouette_cameras": 0},
+                {"arm_twist_max_cameras": -1}):
         with pytest.raises(ValueError, match="silhouette_width"):
             TrackerSettings(**bad)

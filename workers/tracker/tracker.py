@@ -308,6 +308,11 @@ class TrackerSettings:
         and the count of unexplained hull voxels within its reach (both must drop).
     arm_twist_cost_slack : float
         See ``arm_twist_acceptance``.
+    arm_twist_max_cameras : int
+        The twist starts run only on hulls of at most this many cameras (default 5):
+        they answer the 4-camera hull's ghost volume and coarse twist; with 8 cameras
+        they were measured to gain nothing on `turn` and to throw an arm of CC
+        cc_006_10 past 150 mm on two of four seeds (docs/tracker.md, "Session 7").
     silhouette_margin : int
         Pixels (at the silhouette scale, summed over the cameras) by which a refit's
         mismatch must beat the fit's.
@@ -376,6 +381,7 @@ class TrackerSettings:
     arm_twist_straighten: bool = True
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
+    arm_twist_max_cameras: int = 5
     silhouette_margin: int = 20
     silhouette_width: int = 320
     silhouette_cameras: int = 4
@@ -450,10 +456,12 @@ class TrackerSettings:
             raise ValueError(f"proposal_acceptance must be 'hull', 'hull+silhouette' or "
                              f"'silhouette', got {self.proposal_acceptance!r}")
         if (not self.arm_twist_cost_slack >= 1.0 or self.silhouette_margin < 0
-                or self.silhouette_width < 1 or self.silhouette_cameras < 1):
-            raise ValueError(f"arm_twist_cost_slack must be >= 1, silhouette_margin >= 0, "
-                             f"silhouette_width and silhouette_cameras >= 1, got "
-                             f"{self.arm_twist_cost_slack}, {self.silhouette_margin}, "
+                or self.silhouette_width < 1 or self.silhouette_cameras < 1
+                or self.arm_twist_max_cameras < 0):
+            raise ValueError(f"arm_twist_cost_slack must be >= 1, silhouette_margin and "
+                             f"arm_twist_max_cameras >= 0, silhouette_width and "
+                             f"silhouette_cameras >= 1, got {self.arm_twist_cost_slack}, "
+                             f"{self.silhouette_margin}, {self.arm_twist_max_cameras}, "
                              f"{self.silhouette_width}, {self.silhouette_cameras}")
         unknown = {*self.proposal_limbs, *self.contact_limbs} - {"l_arm", "r_arm", "l_leg",
                                                                  "r_leg"}
@@ -1238,7 +1246,8 @@ class Tracker:
             params, extra = self.propose_limbs(objective, voxels, voxel_size, params, cameras)
             iterations += extra
         if (s.arm_twists and not self.lost_run
-                and (cameras is not None or s.arm_twist_acceptance == "hull")):
+                and (cameras is not None or s.arm_twist_acceptance == "hull")
+                and (cameras is None or len(cameras) <= s.arm_twist_max_cameras)):
             params, extra = self.twist_arms(objective, voxels, voxel_size, params, prediction,
                                             cameras)
             iterations += extra
