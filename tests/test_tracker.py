@@ -726,7 +726,7 @@ def test_silhouette_twists_run_only_with_few_cameras(model: BodyModel) -> None:
     truth = sk.spread_arms_params((0.0, 0.0, 0.0))
     truth[arm.hinge] = 1.0
     voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
-    # With more cameras than arm_twist_max_cameras (8 > 5) they are not tried either.
+    # With more cameras than silhouette_max_cameras (8 > 5) they are not tried either.
     for cameras, tried in ((None, 0), (_ring(), 1), (_ring(8), 0)):
         tracker = Tracker(model, truth, TrackerSettings(), rng=np.random.default_rng(1))
         r = tracker.track(1, voxels, VOXEL, cameras=cameras)
@@ -742,6 +742,6 @@ def test_arm_twist_settings_are_validated() -> None:
         TrackerSettings(arm_twist_acceptance="masks")
     for bad in ({"arm_twist_cost_slack": 0.9}, {"silhouette_margin": -1},
                 {"silhouette_width": 0}, {"silhouette_cameras": 0},
-                {"arm_twist_max_cameras": -1}):
+                {"silhouette_max_cameras": -1}):
         with pytest.raises(ValueError, match="silhouette_width"):
             TrackerSettings(**bad)

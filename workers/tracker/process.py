@@ -90,7 +90,7 @@ def warm_up(settings: PipelineSettings, voxel_size: float, rig: Rig | None = Non
                       axis=0)
     voxels = ((cells + 0.5) * voxel_size).astype(np.float32)
     tracker = Tracker(model, params, settings.tracker, np.random.default_rng(0))
-    # Four cameras: the twist starts run (arm_twist_max_cameras) whatever the rig's size.
+    # Four cameras: the twist starts run (silhouette_max_cameras) whatever the rig's size.
     cameras = list(rig.values())[:4] if rig is not None else None
     for frame in range(2):
         tracker.track(frame, voxels, voxel_size, cameras=cameras)

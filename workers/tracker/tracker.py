@@ -308,11 +308,14 @@ class TrackerSettings:
         and the count of unexplained hull voxels within its reach (both must drop).
     arm_twist_cost_slack : float
         See ``arm_twist_acceptance``.
-    arm_twist_max_cameras : int
-        The twist starts run only on hulls of at most this many cameras (default 5):
-        they answer the 4-camera hull's ghost volume and coarse twist; with 8 cameras
-        they were measured to gain nothing on `turn` and to throw an arm of CC
-        cc_006_10 past 150 mm on two of four seeds (docs/tracker.md, "Session 7").
+    silhouette_max_cameras : int
+        The silhouettes judge (the twist starts run, ``proposal_acceptance`` applies)
+        only on hulls of at most this many cameras (default 5; larger hulls: no twist
+        starts, the proposals by ``"hull"``). They answer the ghost volume of a
+        4-camera hull; with 8 cameras, seeds 0-3, the twist starts gained nothing on
+        `turn` and threw an arm of CC cc_006_10 past 150 mm on two seeds, the
+        silhouette proposals took CMU 131_03 past 150 mm on two (docs/tracker.md,
+        "Session 7").
     silhouette_margin : int
         Pixels (at the silhouette scale, summed over the cameras) by which a refit's
         mismatch must beat the fit's.
@@ -381,7 +384,7 @@ class TrackerSettings:
     arm_twist_straighten: bool = True
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
-    arm_twist_max_cameras: int = 5
+    silhouette_max_cameras: int = 5
     silhouette_margin: int = 20
     silhouette_width: int = 320
     silhouette_cameras: int = 4
@@ -457,11 +460,11 @@ class TrackerSettings:
                              f"'silhouette', got {self.proposal_acceptance!r}")
         if (not self.arm_twist_cost_slack >= 1.0 or self.silhouette_margin < 0
                 or self.silhouette_width < 1 or self.silhouette_cameras < 1
-                or self.arm_twist_max_cameras < 0):
+                or self.silhouette_max_cameras < 0):
             raise ValueError(f"arm_twist_cost_slack must be >= 1, silhouette_margin and "
-                             f"arm_twist_max_cameras >= 0, silhouette_width and "
+                             f"silhouette_max_cameras >= 0, silhouette_width and "
                              f"silhouette_cameras >= 1, got {self.arm_twist_cost_slack}, "
-                             f"{self.silhouette_margin}, {self.arm_twist_max_cameras}, "
+                             f"{self.silhouette_margin}, {self.silhouette_max_cameras}, "
                              f"{self.silhouette_width}, {self.silhouette_cameras}")
         unknown = {*self.proposal_limbs, *self.contact_limbs} - {"l_arm", "r_arm", "l_leg",
                                                                  "r_leg"}
@@ -1203,9 +1206,11 @@ class Tracker:
         voxel_colours : ndarray of uint8, shape (M, 3), optional
             BGR colours of the voxels (used when a colour model is set).
         cameras : sequence of Camera, optional
-            The cameras whose silhouettes made the hull: the arm twist starts judge
-            their refits by the hull's projection into them (``arm_twist_acceptance``
-            "silhouette"; without cameras those starts are not tried).
+            The cameras whose silhouettes made the hull: the arm twist starts and the
+            limb proposals judge their refits by the hull's projection into them
+            (``arm_twist_acceptance``, ``proposal_acceptance``), when there are at most
+            ``silhouette_max_cameras``; otherwise, and without cameras, the twist starts
+            are not tried and the proposals are judged by ``"hull"``.
         """
         t0 = time.perf_counter()
         s = self.settings
@@ -1213,6 +1218,8 @@ class Tracker:
         if len(voxels) == 0:
             return self._lost(frame, t0, 0)
         objective = self.objective(voxels, voxel_size, voxel_colours)
+        if cameras is not None and len(cameras) > s.silhouette_max_cameras:
+            cameras = None      # a hull of many cameras: judged in 3-D (little ghost volume)
         start = prediction = self.predict()
         scale = 2 if self.lost_run else 1
         iterations = 0
@@ -1246,8 +1253,7 @@ class Tracker:
             params, extra = self.propose_limbs(objective, voxels, voxel_size, params, cameras)
             iterations += extra
         if (s.arm_twists and not self.lost_run
-                and (cameras is not None or s.arm_twist_acceptance == "hull")
-                and (cameras is None or len(cameras) <= s.arm_twist_max_cameras)):
+                and (cameras is not None or s.arm_twist_acceptance == "hull")):
             params, extra = self.twist_arms(objective, voxels, voxel_size, params, prediction,
                                             cameras)
             iterations += extra
