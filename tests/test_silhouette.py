@@ -211,8 +211,40 @@ def test_part_scoring_equals_drawing_the_whole_mesh(model: BodyModel) -> None:
                    for image, view in zip(_draw(silhouettes, model, pose), silhouettes,
                                           strict=True))
         assert drawn.mismatch(pose) == want
+    # Counted within the sphere the arm stays in, the scores differ from the whole
+    # image's by one constant (the pixels outside it are the same for every pose).
+    joints = model.joint_array(params)
+    shoulder = joints[sk.ALL_JOINTS.index("r_shoulder")]
+    windowed = PartSilhouette(silhouettes, model, params, drawn.split, (shoulder, 1.0))
+    offsets = set()
+    for _ in range(4):
+        pose = params.copy()
+        pose[arm.free] += rng.uniform(-1.2, 1.2, size=arm.free.sum())
+        offsets.add(drawn.mismatch(pose) - windowed.mismatch(pose))
+    assert len(offsets) == 1 and offsets.pop() > 0
     with pytest.raises(ValueError, match="one flag per vertex"):
         FaceSplit.of(model, np.zeros(3, dtype=bool))
+
+
+def test_window_holds_the_sphere_s_image() -> None:
+    rng = np.random.default_rng(12)
+    for cam in ring(4):
+        view = SilhouetteView(cam, 0.5, np.zeros((120, 160), dtype=bool))
+        for _ in range(5):
+            centre = rng.uniform(-0.6, 0.6, size=3) + np.array([0.0, 0.0, 1.0])
+            radius = rng.uniform(0.2, 1.0)
+            x_lo, x_hi, y_lo, y_hi = view.window(centre, radius)
+            directions = rng.normal(size=(500, 3))
+            surface = centre + radius * directions / np.linalg.norm(directions, axis=1,
+                                                                    keepdims=True)
+            uv = view.pixels(surface)
+            inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= 159) & (uv[:, 1] >= 0) & (uv[:, 1] <= 119))
+            u, v = uv[inside].T
+            assert np.all((u >= x_lo) & (u <= x_hi) & (v >= y_lo) & (v <= y_hi))
+            assert 0 <= x_lo <= x_hi <= 159 and 0 <= y_lo <= y_hi <= 119
+    # A sphere around the camera: the whole image.
+    view = SilhouetteView(ring(1)[0], 0.5, np.zeros((120, 160), dtype=bool))
+    assert list(view.window(view.camera.center, 0.5)) == [0, 159, 0, 119]
 
 
 def test_one_sided_drawing_of_the_closed_mesh_is_its_silhouette(model: BodyModel) -> None:
@@ -277,3 +309,21 @@ def test_spread_cameras_pick_the_most_different_directions() -> None:
     assert [c.name for c in spread_cameras([*near, far], 2)] == ["n0", "far"]
     with pytest.raises(ValueError, match="count"):
         spread_cameras(eight, 0)
+
+
+def test_the_drawn_mesh_is_the_same_body_coarser(model: BodyModel) -> None:
+    # The tracker draws a coarser mesh of its body (7k faces for 37k): the same skeleton,
+    # and a silhouette that differs only along its rim.
+    from workers.tracker.tracker import SILHOUETTE_RESOLUTION
+
+    coarse = model.at_resolution(SILHOUETTE_RESOLUTION)
+    params = sk.spread_arms_params((0.1, 0.0, 0.5))
+    params[6:] += np.random.default_rng(2).uniform(-0.4, 0.4, size=18)
+    np.testing.assert_allclose(coarse.joint_array(params), model.joint_array(params))
+    assert len(coarse.faces) < len(model.faces) / 4
+    for cam in ring(3):
+        view = SilhouetteView(cam, 1.0, np.zeros((240, 320), dtype=bool))
+        fine_image, coarse_image = (
+            fill_triangles(view.pixels(m.skin(params)), m.faces, np.zeros_like(view.mask))
+            for m in (model, coarse))
+        assert np.count_nonzero(fine_image != coarse_image) < 0.02 * fine_image.sum()

@@ -3,7 +3,9 @@
 
 Pixel convention (OpenCV's): pixel ``(x, y)`` is centred on the image coordinates
 ``(x, y)``; a pixel is set when its centre lies inside a triangle (edges included) or
-inside a square. Coordinates are floats at the silhouette's own (reduced) scale.
+inside a square. Coordinates are floats at the silhouette's own (reduced) scale. A
+``window`` (4,) int64 ``x_lo, x_hi, y_lo, y_hi`` (inclusive, within the image) limits the
+triangle kernels to the pixels a limb's poses can reach.
 """
 
 from __future__ import annotations
@@ -15,10 +17,10 @@ from numba import njit
 
 
 @njit(cache=True)
-def _triangle(pixels: np.ndarray, faces: np.ndarray, f: int, height: int, width: int,
+def _triangle(pixels: np.ndarray, faces: np.ndarray, f: int, window: np.ndarray,
               one_sided: bool) -> tuple[bool, float, float, float, float, float, float, float,
                                         int, int, int, int]:
-    """Face ``f``'s corners, 1 / signed area and pixel box (first: whether to draw it)."""
+    """Face ``f``'s corners, 1 / signed area and pixel box in the window (first: draw it?)."""
     a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
     x0, y0 = pixels[a, 0], pixels[a, 1]
     x1, y1 = pixels[b, 0], pixels[b, 1]
@@ -29,10 +31,10 @@ def _triangle(pixels: np.ndarray, faces: np.ndarray, f: int, height: int, width:
     if not draw:
         return False, x0, y0, x1, y1, x2, y2, 0.0, 0, -1, 0, -1
     return (True, x0, y0, x1, y1, x2, y2, 1.0 / area,
-            max(math.ceil(min(x0, min(x1, x2))), 0),
-            min(math.floor(max(x0, max(x1, x2))), width - 1),
-            max(math.ceil(min(y0, min(y1, y2))), 0),
-            min(math.floor(max(y0, max(y1, y2))), height - 1))
+            max(math.ceil(min(x0, min(x1, x2))), window[0]),
+            min(math.floor(max(x0, max(x1, x2))), window[1]),
+            max(math.ceil(min(y0, min(y1, y2))), window[2]),
+            min(math.floor(max(y0, max(y1, y2))), window[3]))
 
 
 @njit(cache=True)
@@ -47,7 +49,7 @@ def _covers(x0: float, y0: float, x1: float, y1: float, x2: float, y2: float, in
 
 @njit(cache=True)
 def fill_triangles(pixels: np.ndarray, faces: np.ndarray, out: np.ndarray,
-                   one_sided: bool = False) -> None:
+                   one_sided: bool, window: np.ndarray) -> None:
     """Set ``out`` (H, W) bool where a pixel centre lies in a triangle of ``faces``.
 
     ``pixels`` (V, 2) float64 image coordinates (NaN for points behind the camera: such a
@@ -56,10 +58,9 @@ def fill_triangles(pixels: np.ndarray, faces: np.ndarray, out: np.ndarray,
     are drawn: of a closed, consistently wound mesh that is the same silhouette (every
     ray that enters the surface leaves it again) for half the work.
     """
-    height, width = out.shape
     for f in range(faces.shape[0]):
         draw, x0, y0, x1, y1, x2, y2, inv, lo_x, hi_x, lo_y, hi_y = _triangle(
-            pixels, faces, f, height, width, one_sided)
+            pixels, faces, f, window, one_sided)
         if not draw:
             continue
         for y in range(lo_y, hi_y + 1):
@@ -90,12 +91,11 @@ def fill_squares(centres: np.ndarray, half_sizes: np.ndarray, out: np.ndarray) -
 
 
 @njit(cache=True)
-def count_mismatch(image: np.ndarray, silhouette: np.ndarray) -> int:
-    """Pixels where two (H, W) bool images differ."""
+def count_mismatch(image: np.ndarray, silhouette: np.ndarray, window: np.ndarray) -> int:
+    """Pixels of the window where two (H, W) bool images differ."""
     count = 0
-    height, width = silhouette.shape
-    for y in range(height):
-        for x in range(width):
+    for y in range(window[2], window[3] + 1):
+        for x in range(window[0], window[1] + 1):
             if image[y, x] != silhouette[y, x]:
                 count += 1
     return count
@@ -103,19 +103,20 @@ def count_mismatch(image: np.ndarray, silhouette: np.ndarray) -> int:
 
 @njit(cache=True)
 def mismatch_change(base: np.ndarray, pixels: np.ndarray, faces: np.ndarray,
-                    silhouette: np.ndarray, visited: np.ndarray, stack: np.ndarray) -> int:
-    """How the mismatch of ``base`` against ``silhouette`` changes with ``faces`` drawn in.
+                    silhouette: np.ndarray, visited: np.ndarray, stack: np.ndarray,
+                    one_sided: bool, window: np.ndarray) -> int:
+    """How the window's mismatch of ``base`` against ``silhouette`` changes with ``faces``.
 
     Each pixel the faces cover that ``base`` does not: -1 inside the silhouette, +1
     outside. Work goes with the faces' pixels, not the image's. ``visited`` (H, W) bool
     must be all False and is left so; ``stack`` (H * W,) int64 is scratch.
     """
-    height, width = base.shape
+    width = base.shape[1]
     change = 0
     top = 0
     for f in range(faces.shape[0]):
         draw, x0, y0, x1, y1, x2, y2, inv, lo_x, hi_x, lo_y, hi_y = _triangle(
-            pixels, faces, f, height, width, False)
+            pixels, faces, f, window, one_sided)
         if not draw:
             continue
         for y in range(lo_y, hi_y + 1):

@@ -233,6 +233,12 @@ class BodyModel:
                          build_arm_angle=self._build_angles[0],
                          build_leg_angle=self._build_angles[1])
 
+    def at_resolution(self, resolution: MeshResolution) -> BodyModel:
+        """The same body (lengths, girths, build pose) meshed at another resolution."""
+        return BodyModel(self.dims, self.shape, resolution,
+                         build_arm_angle=self._build_angles[0],
+                         build_leg_angle=self._build_angles[1])
+
     # ------------------------------------------------------------------ kinematics
 
     def _check_ids(self, vertex_ids: Any) -> I64:

@@ -22,6 +22,7 @@ Frames: world metres, Z up; pixel coordinates OpenCV's (pixel ``(x, y)`` centred
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -86,9 +87,15 @@ def fill_triangles(pixels: Any, faces: Any, out: BoolImage,
         ``out``.
     """
     p = _pixels(pixels)
-    _silhouette_kernels.fill_triangles(p, _faces(faces, len(p)), _image(out, "out"),
-                                       bool(one_sided))
+    image = _image(out, "out")
+    _silhouette_kernels.fill_triangles(p, _faces(faces, len(p)), image, bool(one_sided),
+                                       whole_image(image.shape))
     return out
+
+
+def whole_image(shape: tuple[int, ...]) -> NDArray[np.int64]:
+    """The kernels' window (x_lo, x_hi, y_lo, y_hi, inclusive) of a whole (H, W) image."""
+    return np.array([0, shape[1] - 1, 0, shape[0] - 1], dtype=np.int64)
 
 
 def fill_squares(centres: Any, half_sizes: Any, out: BoolImage) -> BoolImage:
@@ -160,6 +167,25 @@ class SilhouetteView:
     def pixels(self, points_world: Any) -> F64:
         """Image coordinates (N, 2) at the view's scale of world points (N, 3), metres."""
         return self.project(points_world)[0]
+
+    def window(self, centre: Any, radius: float) -> NDArray[np.int64]:
+        """The pixel box (x_lo, x_hi, y_lo, y_hi, inclusive) holding a sphere's image.
+
+        Conservative: the sphere's centre projected with the radius seen at its nearest
+        depth (times 1.5 for the distortion and the obliquity off the optical axis); the
+        whole image when the sphere reaches the camera.
+        """
+        (pixel,), (depth,) = self.project(np.reshape(centre, (1, 3)))
+        full = whole_image(self.mask.shape)
+        near = depth - radius
+        if not near > 0.05 or not np.all(np.isfinite(pixel)):
+            return full
+        r = 1.5 * radius * float(self.camera.matrix[0, 0]) * self.scale / near + 1.0
+        box = np.array([math.floor(pixel[0] - r), math.ceil(pixel[0] + r),
+                        math.floor(pixel[1] - r), math.ceil(pixel[1] + r)], dtype=np.int64)
+        box[0::2] = np.maximum(box[0::2], full[0::2])
+        box[1::2] = np.minimum(box[1::2], full[1::2])
+        return box
 
 
 def view_shape(camera: Camera, max_width: int) -> tuple[float, tuple[int, int]]:
@@ -314,40 +340,50 @@ class PartSilhouette:
     """Scores poses that differ only in some vertices (one limb's) against the silhouettes.
 
     The faces that touch none of the moving vertices are drawn once, at ``params``; each
-    scored pose draws the others over them.
+    scored pose draws the others over them. Every face is drawn one-sided: the mesh is
+    closed and consistently wound, so the faces of one winding, fixed and moving alike,
+    cover its silhouette. With ``reach`` only the pixels of the sphere the moving vertices
+    stay in are drawn and counted (the rest is the same for every scored pose).
 
     Parameters
     ----------
     views : sequence of SilhouetteView
     model : BodyModel
-        The surface drawn (the tracker's fitted surface; closed and consistently wound,
-        so its fixed faces are drawn one-sided).
+        The surface drawn (the tracker's fitted surface).
     params : array_like, shape (24,)
         The pose the fixed faces are drawn at.
     split : FaceSplit
         The model's faces split by the vertices the scored poses move
         (``FaceSplit.of(model, vertices_moved_by(model, params, free))``).
+    reach : tuple of (array_like, float), optional
+        A sphere (centre (3,) world metres, radius metres) every moving vertex stays in
+        for every scored pose (a limb's root joint and its length): the counts are then
+        over the pixels it covers.
     """
 
     def __init__(self, views: Sequence[SilhouetteView], model: BodyModel, params: Any,
-                 split: FaceSplit) -> None:
+                 split: FaceSplit, reach: tuple[Any, float] | None = None) -> None:
         self.views = tuple(views)
         self.model = model
         self.split = split
         posed = model.skin(np.asarray(params, dtype=np.float64))
+        self._windows = [whole_image(view.mask.shape) if reach is None
+                         else view.window(reach[0], float(reach[1])) for view in self.views]
         self._base = []
         self._base_mismatch = 0
-        for view in self.views:
+        for view, window in zip(self.views, self._windows, strict=True):
             image = np.zeros_like(view.mask)
             _silhouette_kernels.fill_triangles(view.pixels(posed), split.fixed_faces, image,
-                                               True)
+                                               True, window)
             self._base.append(image)
-            self._base_mismatch += int(_silhouette_kernels.count_mismatch(image, view.mask))
+            self._base_mismatch += int(_silhouette_kernels.count_mismatch(image, view.mask,
+                                                                          window))
         self._visited = [np.zeros_like(view.mask) for view in self.views]
         self._stack = np.empty(max(view.mask.size for view in self.views), dtype=np.int64)
 
     def mismatch(self, params: Any) -> int:
-        """Pixels, summed over the views, where the drawn model and the silhouette differ.
+        """Pixels, summed over the views (and windows), where the drawn model and the
+        silhouette differ.
 
         Only the moving faces are drawn: the fixed faces' mismatch was counted once, and
         the moving ones change it pixel by pixel where they cover what those leave open.
@@ -355,10 +391,12 @@ class PartSilhouette:
         points = self.model.skin(np.asarray(params, dtype=np.float64), self.split.vertex_ids)
         return self._base_mismatch + sum(
             int(_silhouette_kernels.mismatch_change(base, view.pixels(points),
-                                                    self.split.moving_faces,
-                                                    view.mask, visited, self._stack))
-            for view, base, visited in zip(self.views, self._base, self._visited, strict=True))
+                                                    self.split.moving_faces, view.mask,
+                                                    visited, self._stack, True, window))
+            for view, base, visited, window in zip(self.views, self._base, self._visited,
+                                                   self._windows, strict=True))
 
 
 __all__ = ["FaceSplit", "PartSilhouette", "SilhouetteView", "fill_squares", "fill_triangles",
-           "hull_silhouettes", "spread_cameras", "vertices_moved_by", "view_shape"]
+           "hull_silhouettes", "spread_cameras", "vertices_moved_by", "view_shape",
+           "whole_image"]

@@ -94,6 +94,7 @@ from service import skeleton as sk
 from service.calibration import Camera
 from workers.tracker import _proposal_kernels
 from workers.tracker.colour import ColourModel
+from workers.tracker.init import FIT_RESOLUTION
 from workers.tracker.limits import JointLimits, constrain
 from workers.tracker.lm import LevenbergMarquardt
 from workers.tracker.model import BodyModel
@@ -756,6 +757,16 @@ def voxel_clusters(voxels: Any, voxel_size: float) -> tuple[NDArray[np.int64], N
     return labels, np.bincount(labels, minlength=n).astype(np.int64)
 
 
+#: The mesh drawn into the silhouettes (the initialisation's coarse fitting mesh: 3.5k
+#: vertices, 7k faces; its facets deviate from the full mesh's tubes by ~1 mm).
+SILHOUETTE_RESOLUTION = FIT_RESOLUTION
+
+#: Metres added to a limb's reach for the sphere its surface stays in (the silhouette
+#: window): the girth about the root joint (a shoulder's deltoid, a buttock) and the
+#: half voxel of the fitted surface's offset.
+LIMB_SPHERE_MARGIN = 0.2
+
+
 def limb_reach(joints: F64, limb: Limb, end_extent: float, voxel_size: float
                ) -> tuple[F64, float]:
     """A limb's root joint (3,) and how far from it (metres) its extreme point can lie.
@@ -1103,6 +1114,7 @@ class Tracker:
             self.all_parts_optimizer = SMD(s.smd, s.limits, final_step_scale(s))
         self._fit_models: dict[float, BodyModel] = {}
         self._splits: dict[tuple[int, str], FaceSplit] = {}
+        self._silhouette_models: dict[float, BodyModel] = {}
         self._frame_views: tuple[Any, float, tuple[SilhouetteView, ...]] | None = None
         self._normals: dict[int, F64] = {}
         deterministic = s.optimizer == "lm" or s.sampling == "deterministic"
@@ -1534,8 +1546,9 @@ class Tracker:
                 if passes and judge != "hull":
                     assert cameras is not None
                     drawn = PartSilhouette(self._views(full_hull, voxel_size, cameras),
-                                           self.fit_model(voxel_size), params,
-                                           self._face_split(limb, voxel_size))
+                                           self.silhouette_model(voxel_size), params,
+                                           self._face_split(limb, voxel_size),
+                                           self._limb_sphere(params, limb, voxel_size))
                     passes = (drawn.mismatch(res.params)
                               < drawn.mismatch(params) - s.silhouette_margin)
                 if passes:
@@ -1608,8 +1621,9 @@ class Tracker:
             if by_silhouette:
                 assert cameras is not None
                 drawn = PartSilhouette(self._views(voxels, voxel_size, cameras),
-                                       self.fit_model(voxel_size), params,
-                                       self._face_split(limb, voxel_size))
+                                       self.silhouette_model(voxel_size), params,
+                                       self._face_split(limb, voxel_size),
+                                       self._limb_sphere(params, limb, voxel_size))
                 best_count = drawn.mismatch(params) - s.silhouette_margin
             else:
                 region = v[self._proposal_region(v, voxel_size, params, {limb.name})
@@ -1663,9 +1677,27 @@ class Tracker:
                 chosen, voxels, voxel_size, self.settings.silhouette_width))
         return cached[2]
 
+    def _limb_sphere(self, params: F64, limb: Limb, voxel_size: float) -> tuple[F64, float]:
+        """A sphere about the limb's root holding its surface in any pose of its own
+        parameters (the limb's reach and a margin for the surface's girth)."""
+        root, reach = limb_reach(self.model.joint_array(params), limb,
+                                 self._end_extent[limb.name], voxel_size)
+        return root, reach + LIMB_SPHERE_MARGIN
+
+    def silhouette_model(self, voxel_size: float) -> BodyModel:
+        """The fitted surface as drawn into the silhouettes: the same body meshed at
+        :data:`SILHOUETTE_RESOLUTION` (7k faces instead of 37k: drawing costs per face, and
+        its facets are well under a silhouette pixel), offset as :meth:`fit_model`."""
+        offset = self.settings.surface_offset * float(voxel_size)
+        drawn = self._silhouette_models.get(offset)
+        if drawn is None:
+            drawn = self._silhouette_models[offset] = offset_model(
+                self.model.at_resolution(SILHOUETTE_RESOLUTION), offset)
+        return drawn
+
     def _face_split(self, limb: Limb, voxel_size: float) -> FaceSplit:
-        """The fitted surface's faces split by the limb's moving vertices (cached per model)."""
-        model = self.fit_model(voxel_size)
+        """The drawn surface's faces split by the limb's moving vertices (cached per model)."""
+        model = self.silhouette_model(voxel_size)
         key = (id(model), limb.name)
         split = self._splits.get(key)
         if split is None:
