@@ -13,7 +13,7 @@ the cameras) tells the two apart where the 3-D counts tie.
 
 The silhouettes are the hull's projection (its surface voxels drawn as squares of a voxel's
 face-on size), not the segmentation masks: the tracker receives hulls, the projection holds
-no clutter outside the volume (posters, a shadow beyond the floor), and it is what ``track``
+no clutter outside the volume (the synthetic room's wall posters), and it is what ``track``
 and the service both have. Images are drawn at a reduced scale (``max_width`` pixels wide).
 
 Frames: world metres, Z up; pixel coordinates OpenCV's (pixel ``(x, y)`` centred on
