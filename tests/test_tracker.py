@@ -719,6 +719,31 @@ def test_twist_starts_recover_a_bent_arm_in_the_wrong_plane(model: BodyModel,
             tracker.twist_arms(objective, voxels, VOXEL, wrong, wrong)
 
 
+def test_swing_starts_recover_an_upper_arm_pointing_the_wrong_way(model: BodyModel) -> None:
+    # The 4-camera clips' failures: the elbow itself off, the upper arm swung, which no
+    # twist about the upper arm repairs.
+    arm = next(limb for limb in LIMBS if limb.name == "l_arm")
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    truth[arm.hinge] = 1.0
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    wrong = truth.copy()
+    wrong[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_x(0.5))
+    elbow = sk.ALL_JOINTS.index("l_elbow")
+    true_joints = model.joint_array(truth)
+    assert np.linalg.norm(model.joint_array(wrong)[elbow] - true_joints[elbow]) > 0.1
+    found = []
+    for swings in ((), (-0.5, 0.5)):
+        tracker = Tracker(model, wrong, TrackerSettings(arm_swings=swings),
+                          rng=np.random.default_rng(0))
+        fixed, _ = tracker.twist_arms(tracker.objective(voxels, VOXEL), voxels, VOXEL,
+                                      wrong, wrong, _ring())
+        found.append(float(np.linalg.norm(model.joint_array(fixed)[elbow]
+                                          - true_joints[elbow])))
+    assert found[1] < 0.04 < found[0]
+    with pytest.raises(ValueError, match="arm_swings"):
+        TrackerSettings(arm_swings=(float("inf"),))
+
+
 def test_silhouette_twists_run_only_with_few_cameras(model: BodyModel) -> None:
     # By default the twist starts are judged by the hull's projection; without the
     # cameras track() does not try them (and needs nothing it was not given).

@@ -300,6 +300,9 @@ class TrackerSettings:
     arm_twist_straighten : bool
         Also refit the bending arm from its elbow straightened (the fit keeps
         too much flexion while a swinging arm unbends).
+    arm_swings : tuple of float
+        Further starts for the same search (radians; default none): the upper arm
+        swung about each of its two cross axes by each angle (the elbow moves).
     arm_twist_acceptance : {"silhouette", "hull"}
         How a twisted start's refit is judged. ``"silhouette"`` (default): by the
         pixels where the drawn model and the hull's projection disagree
@@ -383,6 +386,7 @@ class TrackerSettings:
     arm_twist_flexion: float = 0.3
     arm_twist_every: int = 2
     arm_twist_straighten: bool = True
+    arm_swings: tuple[float, ...] = ()
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
     silhouette_max_cameras: int = 5
@@ -451,6 +455,9 @@ class TrackerSettings:
             raise ValueError(f"proposal_start_ratio must be positive, "
                              f"got {self.proposal_start_ratio}")
         object.__setattr__(self, "arm_twists", tuple(float(t) for t in self.arm_twists))
+        object.__setattr__(self, "arm_swings", tuple(float(t) for t in self.arm_swings))
+        if not all(math.isfinite(t) for t in self.arm_swings):
+            raise ValueError("arm_swings must be finite radians")
         if not all(math.isfinite(t) for t in self.arm_twists) or self.arm_twist_every < 1:
             raise ValueError("arm_twists must be finite radians and arm_twist_every >= 1")
         if self.arm_twist_acceptance not in ("silhouette", "hull"):
@@ -1644,6 +1651,12 @@ class Tracker:
                 start = params.copy()
                 start[limb.hinge] = 0.0
                 starts.append(start)
+            for swing in s.arm_swings:
+                for turn in (sk.rot_x, sk.rot_y):
+                    # The upper arm swung about an axis across it: the elbow moves.
+                    start = params.copy()
+                    start[limb.ball] = sk.axis_angle(rotation @ turn(swing))
+                    starts.append(start)
             for start in starts:
                 res = self.optimizer.minimise(objective, constrain(start, s.limits),
                                               limb.free, limb.parts, self.sampler,
