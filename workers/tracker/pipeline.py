@@ -255,9 +255,11 @@ class FrameTracker:
         Cameras of the rig the hulls come from; the shape refit needs at least
         ``settings.refit_min_cameras`` (None: not checked; with ``cameras``, their number).
     cameras : mapping of str to Camera, optional
-        The rig's calibrated cameras, by name: the tracker's arm twist starts judge their
-        refits by the hull's projection into the cameras that made each hull
-        (:mod:`workers.tracker.silhouette`); without them those starts are not tried.
+        The rig's calibrated cameras, by name: on hulls of at most
+        ``silhouette_max_cameras`` the tracker's arm twist starts and limb proposals
+        judge their refits by the hull's projection into the cameras that made the hull
+        (:mod:`workers.tracker.silhouette`); without them the twist starts are not tried
+        and the proposals are judged in 3-D.
 
     Notes
     -----
@@ -314,7 +316,8 @@ class FrameTracker:
         self._job: threading.Thread | None = None
         self._job_result: tuple[Initialisation, Tracker] | None = None
         self._job_error: BaseException | None = None
-        # Hulls received while a background attempt runs, (frame, voxels, colours): once
+        # Hulls received while a background attempt runs, (frame, voxels, colours, the
+        # cameras that made them): once
         # initialised, the thread tracks through them (every CATCH_UP_STRIDE-th) to bring
         # the pose up to date before handing the tracker over. Guarded by _lock.
         self._backlog: list[tuple[int, np.ndarray, np.ndarray | None,
