@@ -317,9 +317,9 @@ class FrameTracker:
         self._job_result: tuple[Initialisation, Tracker] | None = None
         self._job_error: BaseException | None = None
         # Hulls received while a background attempt runs, (frame, voxels, colours, the
-        # cameras that made them): once
-        # initialised, the thread tracks through them (every CATCH_UP_STRIDE-th) to bring
-        # the pose up to date before handing the tracker over. Guarded by _lock.
+        # cameras that made them): once initialised, the thread tracks through them (every
+        # CATCH_UP_STRIDE-th) to bring the pose up to date before handing the tracker over.
+        # Guarded by _lock.
         self._backlog: list[tuple[int, np.ndarray, np.ndarray | None,
                                   list[Camera] | None]] = []
         self._lock = threading.Lock()
