@@ -1552,10 +1552,8 @@ class Tracker:
                 passes = after_count < limit or judge == "silhouette"
                 if passes and judge != "hull":
                     assert cameras is not None
-                    drawn = PartSilhouette(self._views(full_hull, voxel_size, cameras),
-                                           self.silhouette_model(voxel_size), params,
-                                           self._face_split(limb, voxel_size),
-                                           self._limb_sphere(params, limb, voxel_size))
+                    drawn = self._limb_silhouette(full_hull, voxel_size, cameras, params,
+                                                  limb)
                     passes = (drawn.mismatch(res.params)
                               < drawn.mismatch(params) - s.silhouette_margin)
                 if passes:
@@ -1610,7 +1608,6 @@ class Tracker:
         """
         s = self.settings
         iterations = 0
-        v = np.asarray(voxels, dtype=np.float64)
         by_silhouette = s.arm_twist_acceptance == "silhouette"
         if by_silhouette and cameras is None:
             raise ValueError("arm_twist_acceptance 'silhouette' needs the hull's cameras")
@@ -1627,12 +1624,10 @@ class Tracker:
             fit_cost = best_cost = self.limb_cost(objective, params, limb)
             if by_silhouette:
                 assert cameras is not None
-                drawn = PartSilhouette(self._views(voxels, voxel_size, cameras),
-                                       self.silhouette_model(voxel_size), params,
-                                       self._face_split(limb, voxel_size),
-                                       self._limb_sphere(params, limb, voxel_size))
+                drawn = self._limb_silhouette(voxels, voxel_size, cameras, params, limb)
                 best_count = drawn.mismatch(params) - s.silhouette_margin
             else:
+                v = np.asarray(voxels, dtype=np.float64)
                 region = v[self._proposal_region(v, voxel_size, params, {limb.name})
                            & self._side_of_body(v, params,
                                                 1.0 if limb.name[0] == "r" else -1.0)]
@@ -1689,6 +1684,15 @@ class Tracker:
             cached = self._frame_views = (voxels, voxel_size, hull_silhouettes(
                 chosen, voxels, voxel_size, self.settings.silhouette_width))
         return cached[2]
+
+    def _limb_silhouette(self, voxels: Any, voxel_size: float, cameras: Sequence[Camera],
+                         params: F64, limb: Limb) -> PartSilhouette:
+        """Scores of poses of ``limb`` (its own parameters changed from ``params``) against
+        the hull's projection into ``cameras``."""
+        return PartSilhouette(self._views(voxels, voxel_size, cameras),
+                              self.silhouette_model(voxel_size), params,
+                              self._face_split(limb, voxel_size),
+                              self._limb_sphere(params, limb, voxel_size))
 
     def _limb_sphere(self, params: F64, limb: Limb, voxel_size: float) -> tuple[F64, float]:
         """A sphere about the limb's root holding its surface in any pose of its own
