@@ -16,9 +16,13 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.errors import InputError
+
+if TYPE_CHECKING:
+    from service.calibration import Rig
+    from service.take import Take
 
 MODES = ("live", "replay")
 PACES = ("fast", "realtime")
@@ -516,6 +520,34 @@ def complete_config(config: ServiceConfig) -> ServiceConfig:
     return config
 
 
+def service_rig(config: ServiceConfig, take: Take | None = None) -> Rig | None:
+    """The rig the service runs with: the config's ``rig``, else the replayed take's.
+
+    Parameters
+    ----------
+    config : ServiceConfig
+    take : Take, optional
+        The config's take, already open (it is not opened again).
+
+    Returns
+    -------
+    Rig or None
+        None when the config names neither a rig nor a take.
+    """
+    from service.calibration import Rig
+
+    if config.rig is not None:
+        return Rig.load(config.rig)
+    if take is not None:
+        return take.rig
+    if config.take is None:
+        return None
+    from service.take import Take
+
+    with Take.open(config.take) as opened:
+        return opened.rig
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -589,4 +621,4 @@ def replay_config(take: str | Path, out: str | Path, pace: str = "fast",
 __all__ = ["BACKENDS", "MODES", "PACES", "ROLES", "CameraConfig", "Endpoints", "OutputConfig",
            "RerunConfig", "ServiceConfig", "SupervisorConfig", "SyncConfig", "TrackerConfig",
            "TransportConfig", "VolumeConfig", "dump_config", "ipc_endpoints", "load_config",
-           "parse_config", "replay_config"]
+           "parse_config", "replay_config", "service_rig"]

@@ -159,3 +159,24 @@ def test_cameras_must_be_in_the_rig(tiny_take: Path, tmp_path: Path) -> None:
                     '[[cameras]]\nname = "cam7"\nbackend = "replay"\n')
     with pytest.raises(InputError, match=r"\[\[cameras\]\]: camera\(s\) cam7 not in the rig"):
         load_config(path)
+
+
+def test_service_rig_is_the_config_s_else_the_take_s(tiny_take: Path, tmp_path: Path) -> None:
+    # One rule for every process: the config's rig file wins, a replay falls back on its
+    # take's, and without either there is none.
+    from dataclasses import replace
+
+    from service.calibration import Rig
+    from service.config import ServiceConfig, service_rig
+    from service.take import Take
+
+    replay = ServiceConfig(path=None, mode="replay", take=tiny_take)
+    with Take.open(tiny_take) as take:
+        take_rig = take.rig
+        assert service_rig(replay, take) is take.rig
+    assert list(service_rig(replay) or []) == list(take_rig)
+    own = Rig([next(iter(take_rig.values()))])
+    own.save(tmp_path / "rig.toml")
+    chosen = service_rig(replace(replay, rig=tmp_path / "rig.toml"))
+    assert chosen is not None and list(chosen) == list(own)
+    assert service_rig(ServiceConfig(path=None, mode="live")) is None

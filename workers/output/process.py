@@ -26,7 +26,7 @@ import numpy as np
 import zmq
 
 from service import wire
-from service.config import ServiceConfig
+from service.config import ServiceConfig, service_rig
 from service.lifecycle import WorkerRuntime, log
 from service.transport import Sender
 
@@ -199,11 +199,9 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
             from service.take import Take
 
             with Take.open(config.take) as take:
-                fps, rig = float(take.fps), take.rig
-        if config.rig is not None:
-            from service.calibration import Rig
-
-            rig = Rig.load(config.rig)
+                fps, rig = float(take.fps), service_rig(config, take)
+        else:
+            rig = service_rig(config)
         recorder = Recorder(out, fps, config.outputs.jsonl, config.outputs.bvh)
         if config.rerun.sink != "off":
             from service.rerun_adapter import RerunLogger

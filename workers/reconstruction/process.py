@@ -31,7 +31,7 @@ import numpy as np
 import zmq
 
 from service import wire
-from service.config import ServiceConfig
+from service.config import ServiceConfig, service_rig
 from service.lifecycle import WorkerRuntime
 from service.transport import Sender
 from workers.grabber.sync import FrameSetMatcher, MatchedSet, keep_newest_complete
@@ -42,7 +42,6 @@ FAST_TIMEOUT_S = 3.0
 
 def main(config: ServiceConfig, args: argparse.Namespace) -> int:
     """Run the reconstructor."""
-    from service.calibration import Rig
     from workers.reconstruction import HullReconstructor, SurfaceTexturer, VoxelGrid, hull_min_views
 
     live = config.live
@@ -60,13 +59,8 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         if live:
             push.setsockopt(zmq.SNDBUF, 65536)
         sender = Sender(push, live, rt.stop)
-        if config.rig is not None:
-            rig = Rig.load(config.rig)
-        else:
-            from service.take import Take
-
-            with Take.open(config.take) as take:  # type: ignore[arg-type]
-                rig = take.rig
+        rig = service_rig(config)
+        assert rig is not None  # complete_config: replay has a take, live a rig file
         names = config.camera_names
         assert config.volume.min is not None and config.volume.max is not None
         grid = VoxelGrid(config.volume.min, config.volume.max, config.volume.resolution)

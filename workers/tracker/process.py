@@ -45,7 +45,7 @@ import numpy as np
 import zmq
 
 from service.calibration import Rig
-from service.config import ServiceConfig
+from service.config import ServiceConfig, service_rig
 from service.lifecycle import WorkerRuntime, log
 from service.transport import Sender, receive_batch
 from workers.tracker.pipeline import FrameTracker, PipelineSettings, TrackedFrame
@@ -149,15 +149,15 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         push = rt.socket(zmq.PUSH, config.endpoints.poses, bind=False, hwm=max(hwm, 16))
         sender = Sender(push, live, rt.stop)
         fps = 30.0
-        rig: Rig | None = Rig.load(config.rig) if config.rig is not None else None
         if config.take is not None:
             from service.take import Take
 
             with Take.open(config.take) as take:
-                fps = float(take.fps)
-                rig = rig if rig is not None else take.rig
-        elif config.cameras and config.cameras[0].fps:
-            fps = float(config.cameras[0].fps)
+                fps, rig = float(take.fps), service_rig(config, take)
+        else:
+            rig = service_rig(config)
+            if config.cameras and config.cameras[0].fps:
+                fps = float(config.cameras[0].fps)
         settings = pipeline_settings(config)
         forward_hull = config.rerun.sink != "off" and config.rerun.hull
         source = config.endpoints.hull
