@@ -96,6 +96,30 @@ def test_a_phantom_blob_does_not_change_the_measurements(model: BodyModel) -> No
     assert len(largest_component(blob, VOXEL)) == len(blob)
 
 
+def test_heading_follows_the_hands_not_ghost_volume_about_the_chest(model: BodyModel) -> None:
+    heading = 0.4
+    truth = sk.spread_arms_params((0.1, 0.2, 0.0), heading)
+    hull = perfect_hull(model, truth)
+    # A 4-camera ghost: a slab joined to the chest, diagonal to the body (as the ghost
+    # cones of diagonal cameras are), 60 x 16 x 40 cm.
+    joints = model.joints(truth)
+    chest = 0.5 * (joints["l_shoulder"] + joints["r_shoulder"]) - np.array([0.0, 0.0, 0.25])
+    u, w = np.meshgrid(np.arange(-0.3, 0.3, VOXEL), np.arange(-0.2, 0.2, VOXEL), indexing="ij")
+    diagonal = np.array([math.cos(heading + 0.8), math.sin(heading + 0.8), 0.0])
+    slab = [chest + a * diagonal + np.array([0.0, 0.0, c]) + t * np.cross(diagonal, (0, 0, 1))
+            for a, c in zip(u.ravel(), w.ravel(), strict=True) for t in np.arange(0.0, 0.17, 0.04)]
+    ghosted = np.concatenate([hull, np.asarray(slab)])
+    m = measure_hull(ghosted, VOXEL)
+    dh = (m.heading - heading + math.pi) % (2 * math.pi) - math.pi
+    assert abs(dh) < math.radians(2.0)
+    # The slab does tilt the upper body's principal axis (what the heading once was).
+    upper = ghosted[ghosted[:, 2] > 0.9][:, :2]
+    w_, vecs = np.linalg.eigh(np.cov((upper - upper.mean(0)).T))
+    axis = vecs[:, int(np.argmax(w_))]
+    tilt = (math.atan2(axis[1], axis[0]) - heading + math.pi / 2) % math.pi - math.pi / 2
+    assert abs(tilt) > math.radians(4.0)
+
+
 def test_anthropometric_dimensions_have_the_height() -> None:
     for h in (1.5, 1.75, 1.95):
         d = dimensions_for_height(h)

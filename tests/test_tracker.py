@@ -38,6 +38,7 @@ from workers.tracker.tracker import (
     prediction_gains,
     reach_with_extreme,
     smooth_trajectory,
+    swivel_limb,
     two_link_ik,
     unexplained_voxels,
 )
@@ -563,6 +564,34 @@ def test_two_link_ik_reaches_a_reachable_target_exactly(model: BodyModel) -> Non
     ankle = model.joint_array(solved)[sk.ALL_JOINTS.index("l_ankle")]
     direction = (ankle - hip) / np.linalg.norm(ankle - hip)
     np.testing.assert_allclose(direction, (far - hip) / np.linalg.norm(far - hip), atol=1e-9)
+
+
+def test_swivel_keeps_the_end_joint_and_turns_the_middle_one_about_the_line(
+        model: BodyModel) -> None:
+    start = sk.spread_arms_params((0.1, 0.2, 0.0))
+    start[sk.TORSO_R] = (0.2, -0.1, 0.9)          # a body frame that is not the world's
+    for limb in LIMBS:
+        start[limb.hinge] = 0.8
+        root, middle, end = (sk.ALL_JOINTS.index(n) for n in limb.joints[:3])
+        before = model.joint_array(start)
+        axis = before[end] - before[root]
+        axis /= np.linalg.norm(axis)
+        for angle in (-1.2, 0.4, math.pi):
+            turned = swivel_limb(model, start, limb, angle)
+            after = model.joint_array(turned)
+            np.testing.assert_allclose(after[end], before[end], atol=1e-9)
+            np.testing.assert_array_equal(turned[~limb.free], start[~limb.free])
+            assert turned[limb.hinge] == start[limb.hinge]
+            # The middle joint's offset from the line, turned by the angle about it.
+            a, b = (d - (d @ axis) * axis for d in (before[middle] - before[root],
+                                                    after[middle] - before[root]))
+            signed = math.atan2(float(np.cross(a, b) @ axis), float(a @ b))
+            assert abs(math.remainder(signed - angle, 2 * math.pi)) < 1e-9
+    arm = LIMBS[0]
+    collapsed = sk.rest_params()
+    collapsed[arm.hinge] = 0.0
+    with pytest.raises(ValueError, match="not finite"):
+        swivel_limb(model, collapsed, arm, float("nan"))
 
 
 def test_unexplained_voxels_against_brute_force() -> None:

@@ -303,6 +303,10 @@ class TrackerSettings:
     arm_swings : tuple of float
         Further starts for the same search (radians; default none): the upper arm
         swung about each of its two cross axes by each angle (the elbow moves).
+    arm_swivels : tuple of float
+        Further starts for the same search (radians; default none): the whole arm
+        turned about the line from its shoulder to its wrist by each angle, so the
+        wrist stays and the elbow moves round that line (:func:`swivel_limb`).
     arm_twist_acceptance : {"silhouette", "hull"}
         How a twisted start's refit is judged. ``"silhouette"`` (default): by the
         pixels where the drawn model and the hull's projection disagree
@@ -387,6 +391,7 @@ class TrackerSettings:
     arm_twist_every: int = 2
     arm_twist_straighten: bool = True
     arm_swings: tuple[float, ...] = ()
+    arm_swivels: tuple[float, ...] = ()
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
     silhouette_max_cameras: int = 5
@@ -454,12 +459,15 @@ class TrackerSettings:
         if not self.proposal_start_ratio > 0.0:
             raise ValueError(f"proposal_start_ratio must be positive, "
                              f"got {self.proposal_start_ratio}")
-        object.__setattr__(self, "arm_twists", tuple(float(t) for t in self.arm_twists))
+        for name in ("arm_twists", "arm_swings", "arm_swivels"):
+            object.__setattr__(self, name, tuple(float(t) for t in getattr(self, name)))
         object.__setattr__(self, "arm_swings", tuple(float(t) for t in self.arm_swings))
         if not all(math.isfinite(t) for t in self.arm_swings):
             raise ValueError("arm_swings must be finite radians")
-        if not all(math.isfinite(t) for t in self.arm_twists) or self.arm_twist_every < 1:
-            raise ValueError("arm_twists must be finite radians and arm_twist_every >= 1")
+        if (not all(math.isfinite(t) for t in self.arm_twists + self.arm_swings
+                    + self.arm_swivels) or self.arm_twist_every < 1):
+            raise ValueError("arm_twists, arm_swings and arm_swivels must be finite radians "
+                             "and arm_twist_every >= 1")
         if self.arm_twist_acceptance not in ("silhouette", "hull"):
             raise ValueError(f"arm_twist_acceptance must be 'silhouette' or 'hull', "
                              f"got {self.arm_twist_acceptance!r}")
@@ -641,6 +649,42 @@ def two_link_ik(model: BodyModel, params: Any, limb: Limb, target: Any) -> F64:
     turn = _smallest_rotation(have, want)
     torso = sk.rotation_matrix(p[sk.TORSO_R])
     # The ball rotation lives in the body frame: world = torso @ ball.
+    p[limb.ball] = sk.axis_angle(torso.T @ turn @ torso @ sk.rotation_matrix(p[limb.ball]))
+    return p
+
+
+def swivel_limb(model: BodyModel, params: Any, limb: Limb, angle: float) -> F64:
+    """The limb turned rigidly by ``angle`` about the line from its root to its end joint.
+
+    The end joint (wrist or ankle) stays where it is and the middle joint
+    (elbow or knee) moves round that line: of the poses that put the hand
+    where the hull shows it, the one with the elbow elsewhere. Only the ball
+    joint's parameters change (the hinge keeps its flexion); the result is not
+    projected onto the joint limits.
+
+    Parameters
+    ----------
+    model : BodyModel
+    params : ndarray, shape (24,)
+    limb : Limb
+    angle : float
+        Radians, right-handed about the root-to-end direction.
+
+    Returns
+    -------
+    ndarray, shape (24,)
+    """
+    p = np.array(params, dtype=np.float64)
+    root, end = (sk.ALL_JOINTS.index(n) for n in (limb.joints[0], limb.joints[2]))
+    joints = model.joint_array(p)
+    axis = joints[end] - joints[root]
+    length = float(np.linalg.norm(axis))
+    if length < 1e-9 or not math.isfinite(angle):
+        raise ValueError(f"cannot swivel {limb.name}: root and end coincide or angle "
+                         f"{angle!r} is not finite")
+    turn = sk.rotation_matrix(axis / length * angle)
+    torso = sk.rotation_matrix(p[sk.TORSO_R])
+    # As in two_link_ik: world = torso @ ball, and the turn is about a world axis.
     p[limb.ball] = sk.axis_angle(torso.T @ turn @ torso @ sk.rotation_matrix(p[limb.ball]))
     return p
 
@@ -1652,6 +1696,8 @@ class Tracker:
                     start = params.copy()
                     start[limb.ball] = sk.axis_angle(rotation @ turn(swing))
                     starts.append(start)
+            for swivel in s.arm_swivels:
+                starts.append(swivel_limb(self.model, params, limb, swivel))
             for start in starts:
                 res = self.optimizer.minimise(objective, constrain(start, s.limits),
                                               limb.free, limb.parts, self.sampler,
