@@ -32,6 +32,7 @@ from workers.tracker.tracker import (
     TrackerSettings,
     TrajectorySmoother,
     end_extent,
+    farthest_points,
     final_step_scale,
     hull_target,
     limb_alternatives,
@@ -771,6 +772,67 @@ def test_swing_starts_recover_an_upper_arm_pointing_the_wrong_way(model: BodyMod
     assert found[1] < 0.04 < found[0]
     with pytest.raises(ValueError, match="arm_swings"):
         TrackerSettings(arm_swings=(float("inf"),))
+
+
+def test_farthest_points_spread_like_a_brute_force_greedy_choice() -> None:
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-1.0, 1.0, (60, 3))
+    first = np.array([0.9, 0.9, 0.9])
+    chosen = farthest_points(points, 6, first)
+    # The slow reference: the point nearest `first`, then each time the point whose
+    # distance to its nearest chosen point is largest.
+    ref = [int(np.argmin([np.linalg.norm(p - first) for p in points]))]
+    while len(ref) < 6:
+        ref.append(max(range(len(points)), key=lambda i: min(
+            np.linalg.norm(points[i] - points[j]) for j in ref)))
+    np.testing.assert_array_equal(chosen, points[ref])
+    assert len(farthest_points(points[:3], 10, first)) == 3
+    assert len(farthest_points(np.repeat(points[:1], 5, axis=0), 4, first)) == 1
+    with pytest.raises(ValueError, match="count"):
+        farthest_points(points, 0, first)
+
+
+def test_arm_search_recovers_an_arm_in_the_wrong_basin(model: BodyModel) -> None:
+    # The 4-camera clips' failures: the upper arm pointing elsewhere and the elbow folded
+    # the wrong amount; the truth costs less, but no descent from the fit reaches it.
+    arm = next(limb for limb in LIMBS if limb.name == "l_arm")
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    truth[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_x(-0.6))
+    truth[arm.hinge] = 0.9
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    wrong = truth.copy()
+    wrong[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_x(1.1))
+    wrong[arm.hinge] = 1.9
+    elbow, wrist = sk.ALL_JOINTS.index("l_elbow"), sk.ALL_JOINTS.index("l_wrist")
+    true_joints = model.joint_array(truth)
+    assert np.linalg.norm(model.joint_array(wrong)[wrist] - true_joints[wrist]) > 0.2
+    found = []
+    for every in (0, 1):
+        tracker = Tracker(model, wrong, TrackerSettings(arm_search_every=every),
+                          rng=np.random.default_rng(0))
+        objective = tracker.objective(voxels, VOXEL)
+        fixed = wrong
+        if every:
+            fixed, spent = tracker.search_arms(objective, voxels, VOXEL, wrong, _ring())
+            assert spent > 0 and tracker.searches_tried == 2
+        found.append([float(np.linalg.norm(model.joint_array(fixed)[j] - true_joints[j]))
+                      for j in (elbow, wrist)])
+    # From 30 / 58 cm off into the true basin; the last centimetres are the per-frame
+    # fit's (4 views pin the elbow's swivel loosely: the refit's mismatch is within 1 %
+    # of the truth's with the elbow 8-10 cm off).
+    assert found[0][0] > 0.25 and found[0][1] > 0.5
+    assert found[1][0] < 0.12 and found[1][1] < 0.07
+    # A fitting arm is kept (within the refit's noise).
+    tracker = Tracker(model, truth, TrackerSettings(arm_search_every=1),
+                      rng=np.random.default_rng(0))
+    kept, _ = tracker.search_arms(tracker.objective(voxels, VOXEL), voxels, VOXEL, truth,
+                                  _ring())
+    assert np.linalg.norm(model.joint_array(kept)[wrist] - true_joints[wrist]) < 0.04
+    for bad in ({"arm_search_every": -1}, {"arm_search_targets": 0},
+                {"arm_search_swivels": ()}, {"arm_search_ratio": 0.0},
+                {"arm_search_cost_slack": 0.0}):
+        with pytest.raises(ValueError, match="arm_search_every"):
+            TrackerSettings(**bad)
 
 
 def test_silhouette_twists_run_only_with_few_cameras(model: BodyModel) -> None:

@@ -307,6 +307,24 @@ class TrackerSettings:
         Further starts for the same search (radians; default none): the whole arm
         turned about the line from its shoulder to its wrist by each angle, so the
         wrist stays and the elbow moves round that line (:func:`swivel_limb`).
+    arm_search_every : int
+        Silhouette-screened arm search (:meth:`Tracker.search_arms`; 0: off): each
+        arm is searched every this many frames (the two arms on different frames).
+    arm_search_targets : int
+        Wrist targets per search: hull voxels within the arm's reach, spread by
+        farthest-point sampling.
+    arm_search_swivels : tuple of float
+        Radians: each target's two-link solution turned about the shoulder-wrist line
+        by each of these (:func:`swivel_limb`); targets times swivels starts are drawn.
+    arm_search_refits : int
+        The starts with the fewest mismatching pixels refitted (SMD,
+        ``retry_iterations``) and judged as the twist starts are, but for the cost:
+    arm_search_cost_slack : float
+        A searched arm's check cost must be at most this times the fit's.
+    arm_search_ratio : float, optional
+        Search an arm (on its frames) only when its check cost exceeds this times its
+        running level (an exponential average over the frames, weight 0.2); None:
+        always.
     arm_twist_acceptance : {"silhouette", "hull"}
         How a twisted start's refit is judged. ``"silhouette"`` (default): by the
         pixels where the drawn model and the hull's projection disagree
@@ -392,6 +410,12 @@ class TrackerSettings:
     arm_twist_straighten: bool = True
     arm_swings: tuple[float, ...] = ()
     arm_swivels: tuple[float, ...] = ()
+    arm_search_every: int = 0
+    arm_search_targets: int = 8
+    arm_search_swivels: tuple[float, ...] = (0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi)
+    arm_search_refits: int = 2
+    arm_search_cost_slack: float = 1.0
+    arm_search_ratio: float | None = None
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
     silhouette_max_cameras: int = 5
@@ -459,7 +483,7 @@ class TrackerSettings:
         if not self.proposal_start_ratio > 0.0:
             raise ValueError(f"proposal_start_ratio must be positive, "
                              f"got {self.proposal_start_ratio}")
-        for name in ("arm_twists", "arm_swings", "arm_swivels"):
+        for name in ("arm_twists", "arm_swings", "arm_swivels", "arm_search_swivels"):
             object.__setattr__(self, name, tuple(float(t) for t in getattr(self, name)))
         object.__setattr__(self, "arm_swings", tuple(float(t) for t in self.arm_swings))
         if not all(math.isfinite(t) for t in self.arm_swings):
@@ -468,6 +492,17 @@ class TrackerSettings:
                     + self.arm_swivels) or self.arm_twist_every < 1):
             raise ValueError("arm_twists, arm_swings and arm_swivels must be finite radians "
                              "and arm_twist_every >= 1")
+        if (self.arm_search_every < 0 or self.arm_search_targets < 1
+                or not self.arm_search_cost_slack > 0
+                or (self.arm_search_ratio is not None and not self.arm_search_ratio > 0)
+                or self.arm_search_refits < 1 or not self.arm_search_swivels
+                or not all(math.isfinite(t) for t in self.arm_search_swivels)):
+            raise ValueError(f"arm_search_every must be >= 0 (0: off), arm_search_targets "
+                             f"and arm_search_refits >= 1, arm_search_cost_slack > 0, "
+                             f"arm_search_swivels finite radians (at least one), got "
+                             f"{self.arm_search_every}, {self.arm_search_cost_slack}, "
+                             f"{self.arm_search_targets}, {self.arm_search_refits}, "
+                             f"{self.arm_search_swivels}")
         if self.arm_twist_acceptance not in ("silhouette", "hull"):
             raise ValueError(f"arm_twist_acceptance must be 'silhouette' or 'hull', "
                              f"got {self.arm_twist_acceptance!r}")
@@ -687,6 +722,30 @@ def swivel_limb(model: BodyModel, params: Any, limb: Limb, angle: float) -> F64:
     # As in two_link_ik: world = torso @ ball, and the turn is about a world axis.
     p[limb.ball] = sk.axis_angle(torso.T @ turn @ torso @ sk.rotation_matrix(p[limb.ball]))
     return p
+
+
+def farthest_points(points: Any, count: int, first: Any) -> F64:
+    """Up to ``count`` of ``points`` (N, 3) spread by greedy farthest-point sampling.
+
+    Starts from the point nearest ``first`` (3,), then each time takes the point
+    farthest from those taken. Deterministic; fewer when there are fewer points.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or count < 1:
+        raise ValueError(f"points must have shape (N, 3) and count >= 1, got {pts.shape}, "
+                         f"{count}")
+    if not len(pts):
+        return pts.copy()
+    chosen = [int(np.argmin(np.linalg.norm(pts - np.asarray(first, dtype=np.float64),
+                                           axis=1)))]
+    nearest = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    while len(chosen) < min(count, len(pts)):
+        k = int(np.argmax(nearest))
+        if nearest[k] <= 0.0:
+            break
+        chosen.append(k)
+        nearest = np.minimum(nearest, np.linalg.norm(pts - pts[k], axis=1))
+    return pts[chosen]
 
 
 def _smallest_rotation(a: F64, b: F64) -> F64:
@@ -1192,6 +1251,12 @@ class Tracker:
         self.twists_accepted = 0
         # Consecutive frames each arm's elbow has been bent (``arm_twist_flexion``).
         self._bent_frames: dict[str, int] = {}
+        self.searches_tried = 0
+        # Running level (metres) of each arm's check cost, the arm search's trigger.
+        self._arm_level: dict[str, float] = {}
+        self.searches_accepted = 0
+        # Frames tracked (not lost), the arm search's schedule.
+        self._tracked_frames = 0
         # Size (voxels) of each proposed limb's largest unexplained cluster, last frame.
         self.last_clusters: dict[str, int] = {}
         self._surface_ids = np.flatnonzero(model.surface_mask)
@@ -1320,6 +1385,9 @@ class Tracker:
             params, extra = self.twist_arms(objective, voxels, voxel_size, params, prediction,
                                             cameras)
             iterations += extra
+        if s.arm_search_every and not self.lost_run and cameras is not None:
+            params, extra = self.search_arms(objective, voxels, voxel_size, params, cameras)
+            iterations += extra
         check = objective.evaluate(params, self._check_sampler.draw(self._check_rng, ALL_PARTS))
         if check.cost > s.lost_cost or check.coverage < s.lost_coverage:
             self.lost_run += 1
@@ -1331,6 +1399,7 @@ class Tracker:
         self.previous = None if self.lost_run else self.current
         self.current = params
         self.lost_run = 0
+        self._tracked_frames += 1
         ms = (time.perf_counter() - t0) * 1e3
         return FrameResult(frame, params.copy(), check.cost, check.coverage, iterations,
                            False, ms)
@@ -1717,6 +1786,96 @@ class Tracker:
                     best, best_cost, best_count = res.params, cost, count
             if best is not params:
                 self.twists_accepted += 1
+                params = best
+        return params, iterations
+
+    def search_arms(self, objective: Objective, voxels: Any, voxel_size: float,
+                    params: F64, cameras: Sequence[Camera]) -> tuple[F64, int]:
+        """Search an arm's pose afresh, screened by the silhouettes (``arm_search_every``).
+
+        On its frames (every ``arm_search_every``-th tracked frame, the right arm half a
+        period after the left), an arm gets starts that put its wrist on each of
+        ``arm_search_targets`` hull voxels within its reach (spread by farthest-point
+        sampling; :func:`two_link_ik`), each turned about the shoulder-wrist line by
+        each of ``arm_search_swivels`` (:func:`swivel_limb`). Every start is drawn into
+        the hull's projection (about 0.1 ms each); the ``arm_search_refits`` with the
+        fewest mismatching pixels are refitted and judged: a mismatch lower by
+        ``silhouette_margin`` than the fit's, a check cost at most
+        ``arm_search_cost_slack`` times the fit's. The per-frame fit only descends from
+        the prediction: an arm that went into the wrong basin (the upper arm pointing
+        the wrong way, an elbow folded while the true one opens) stays there, though
+        the true pose costs less in 3-D and in the silhouettes (docs/tracker.md,
+        "Session 8").
+
+        Parameters
+        ----------
+        objective : Objective
+            The frame's objective.
+        voxels : ndarray, shape (M, 3)
+            The frame's surface voxel centres, world metres.
+        voxel_size : float
+            Metres.
+        params : ndarray, shape (24,)
+            The pose after the other stages.
+        cameras : sequence of Camera
+            The hull's cameras.
+
+        Returns
+        -------
+        params : ndarray, shape (24,)
+            The pose with a searched arm replaced when a refit was accepted.
+        iterations : int
+            Iterations spent on the refits.
+        """
+        s = self.settings
+        period = s.arm_search_every
+        iterations = 0
+        v = np.asarray(voxels, dtype=np.float64)
+        for k, limb in enumerate(LIMBS[:2]):
+            if (self._tracked_frames + k * (period // 2)) % period:
+                continue
+            fit_cost = self.limb_cost(objective, params, limb)
+            if s.arm_search_ratio is not None:
+                level = self._arm_level.get(limb.name, fit_cost)
+                # The level follows slowly, so a failure does not become the norm.
+                self._arm_level[limb.name] = 0.8 * level + 0.2 * fit_cost
+                if fit_cost <= s.arm_search_ratio * level:
+                    continue
+            side = 1.0 if limb.name[0] == "r" else -1.0
+            joints = self.model.joint_array(params)
+            root, middle, end = (sk.ALL_JOINTS.index(n) for n in limb.joints[:3])
+            reach = float(np.linalg.norm(joints[middle] - joints[root])
+                          + np.linalg.norm(joints[end] - joints[middle]))
+            offsets = np.linalg.norm(v - joints[root], axis=1)
+            pool = v[(offsets <= reach) & (offsets >= 0.25 * reach)
+                     & self._arm_candidates(v, voxel_size, params, side)]
+            if not len(pool):
+                continue
+            targets = farthest_points(pool, s.arm_search_targets, joints[end])
+            starts = []
+            for target in targets:
+                reached = two_link_ik(self.model, params, limb, target)
+                for swivel in s.arm_search_swivels:
+                    start = swivel_limb(self.model, reached, limb, swivel) if swivel else reached
+                    starts.append(constrain(start, s.limits))
+            self.searches_tried += 1
+            drawn = self._limb_silhouette(v, voxel_size, cameras, params, limb)
+            fit_count = drawn.mismatch(params)
+            counts = np.array([drawn.mismatch(start) for start in starts])
+            best, best_count = params, fit_count - s.silhouette_margin
+            for i in np.argsort(counts, kind="stable")[:s.arm_search_refits]:
+                res = self.optimizer.minimise(objective, starts[int(i)], limb.free,
+                                              limb.parts, self.sampler, self.rng,
+                                              s.retry_iterations)
+                iterations += res.iterations
+                if self.limb_cost(objective, res.params, limb) > (
+                        s.arm_search_cost_slack * fit_cost):
+                    continue
+                count = drawn.mismatch(res.params)
+                if count < best_count:
+                    best, best_count = res.params, count
+            if best is not params:
+                self.searches_accepted += 1
                 params = best
         return params, iterations
 
