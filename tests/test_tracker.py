@@ -808,7 +808,8 @@ def test_arm_search_recovers_an_arm_in_the_wrong_basin(model: BodyModel) -> None
     assert np.linalg.norm(model.joint_array(wrong)[wrist] - true_joints[wrist]) > 0.2
     found = []
     for every in (0, 1):
-        tracker = Tracker(model, wrong, TrackerSettings(arm_search_every=every),
+        tracker = Tracker(model, wrong, TrackerSettings(arm_search_every=every,
+                                                        arm_search_ratio=None),
                           rng=np.random.default_rng(0))
         objective = tracker.objective(voxels, VOXEL)
         fixed = wrong
@@ -823,7 +824,7 @@ def test_arm_search_recovers_an_arm_in_the_wrong_basin(model: BodyModel) -> None
     assert found[0][0] > 0.25 and found[0][1] > 0.5
     assert found[1][0] < 0.12 and found[1][1] < 0.07
     # A fitting arm is kept (within the refit's noise).
-    tracker = Tracker(model, truth, TrackerSettings(arm_search_every=1),
+    tracker = Tracker(model, truth, TrackerSettings(arm_search_ratio=None),
                       rng=np.random.default_rng(0))
     kept, _ = tracker.search_arms(tracker.objective(voxels, VOXEL), voxels, VOXEL, truth,
                                   _ring())
@@ -847,6 +848,22 @@ def test_silhouette_twists_run_only_with_few_cameras(model: BodyModel) -> None:
         tracker = Tracker(model, truth, TrackerSettings(), rng=np.random.default_rng(1))
         r = tracker.track(1, voxels, VOXEL, cameras=cameras)
         assert not r.lost and tracker.twists_tried == tried
+
+
+def test_arm_search_runs_when_an_arm_cost_jumps_on_few_cameras(model: BodyModel) -> None:
+    arm = next(limb for limb in LIMBS if limb.name == "l_arm")
+    steady = sk.spread_arms_params((0.0, 0.0, 0.0))
+    moved = steady.copy()
+    # The arm swung down and forward between two frames, further than one frame's descent.
+    moved[arm.ball] = sk.axis_angle(sk.rotation_matrix(steady[arm.ball]) @ sk.rot_x(-1.2))
+    hulls = [perfect_hull(offset_model(model, 0.5 * VOXEL), p) for p in (steady, moved)]
+    for cameras, searched in ((None, False), (_ring(), True), (_ring(8), False)):
+        tracker = Tracker(model, steady, TrackerSettings(), rng=np.random.default_rng(2))
+        for frame in range(1, 4):
+            tracker.track(frame, hulls[0], VOXEL, cameras=cameras)
+        assert tracker.searches_tried == 0         # the arms' costs at their level
+        tracker.track(4, hulls[1], VOXEL, cameras=cameras)
+        assert (tracker.searches_tried > 0) == searched
 
 
 def test_arm_twist_settings_are_validated() -> None:

@@ -107,6 +107,11 @@ ANTHROPOMETRIC_RATIOS: dict[str, tuple[float, str]] = {
 }
 
 
+#: Metres of either end of the spread arms whose voxels' centroids give the heading
+#: (about a hand's length).
+HAND_SPAN = 0.15
+
+
 class NoSpreadPose(ValueError):
     """The hull is not in the spread-arms initialisation pose (the message says why)."""
 
@@ -244,7 +249,11 @@ def measure_hull(voxels: Any, voxel_size: float, min_span_ratio: float = 0.75) -
     # reverse. The principal axis only finds the hands: with 4 cameras the ghost volume
     # about the chest tilts it (0.04-0.15 rad off on the CMU clips' first frames, the hand
     # line 0.01-0.03; docs/initialisation.md).
-    across = (tip_a - tip_b)[:2]
+    # The centroids of the outer HAND_SPAN of either end, not the finger tips alone:
+    # a few voxels quantise the tips' line to a voxel over the span (0.009 rad on a
+    # perfect 2 cm hull).
+    across = (upper[side > hi - HAND_SPAN].mean(axis=0)
+              - upper[side < lo + HAND_SPAN].mean(axis=0))[:2]
     heading = (math.atan2(across[1], across[0]) if float(np.linalg.norm(across)) > voxel_size
                else math.atan2(axis[1], axis[0]))
     forward = np.array([-math.sin(heading), math.cos(heading)])

@@ -308,8 +308,10 @@ class TrackerSettings:
         turned about the line from its shoulder to its wrist by each angle, so the
         wrist stays and the elbow moves round that line (:func:`swivel_limb`).
     arm_search_every : int
-        Silhouette-screened arm search (:meth:`Tracker.search_arms`; 0: off): each
-        arm is searched every this many frames (the two arms on different frames).
+        Silhouette-screened arm search (:meth:`Tracker.search_arms`; 0: off; like the
+        twist starts, only on hulls of at most ``silhouette_max_cameras`` cameras): each
+        arm may be searched every this many frames (the two arms on different frames;
+        default every frame, as ``arm_search_ratio`` allows).
     arm_search_targets : int
         Wrist targets per search: hull voxels within the arm's reach, spread by
         farthest-point sampling.
@@ -324,7 +326,9 @@ class TrackerSettings:
     arm_search_ratio : float, optional
         Search an arm (on its frames) only when its check cost exceeds this times its
         running level (an exponential average over the frames, weight 0.2); None:
-        always.
+        always. Default 1.3: searched on every frame, both arms, the search repaired
+        and broke 4-camera arms alike; on the frames where an arm's cost jumps it
+        repairs more than it breaks (docs/tracker.md, "Session 8").
     arm_twist_acceptance : {"silhouette", "hull"}
         How a twisted start's refit is judged. ``"silhouette"`` (default): by the
         pixels where the drawn model and the hull's projection disagree
@@ -410,12 +414,12 @@ class TrackerSettings:
     arm_twist_straighten: bool = True
     arm_swings: tuple[float, ...] = ()
     arm_swivels: tuple[float, ...] = ()
-    arm_search_every: int = 0
+    arm_search_every: int = 1
     arm_search_targets: int = 8
     arm_search_swivels: tuple[float, ...] = (0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi)
     arm_search_refits: int = 2
     arm_search_cost_slack: float = 1.0
-    arm_search_ratio: float | None = None
+    arm_search_ratio: float | None = 1.3
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
     silhouette_max_cameras: int = 5
