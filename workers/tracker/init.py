@@ -7,9 +7,10 @@ Measurements on the surface voxels (world metres, Z up)
   Height = top - bottom + one voxel (voxel centres lie half a voxel inside).
 * **Heading**: the principal axes of the upper body's voxels (above half the
   height) in the horizontal plane; spread arms make the widest direction the
-  subject's left-right axis, and the hands (below) at its two ends give the
-  heading: the line from hand to hand (ghost volume about the chest tilts the
-  principal axis itself). The front/back ambiguity is resolved by the
+  subject's left-right axis, and the arms' two ends along it give the heading:
+  the line between the centroids of their outer ``HAND_SPAN`` (15 cm; ghost
+  volume about the chest tilts the principal axis itself, and the few voxels of
+  the finger tips alone quantise to a voxel). The front/back ambiguity is resolved by the
   feet: the voxels of the lowest 3 cm (the feet) lie in front of those 10-25 cm
   up (the shanks) by about a third of the foot length. When that cue is
   weaker than 1.5 cm both headings are fitted and the lower cost kept.
@@ -245,13 +246,12 @@ def measure_hull(voxels: Any, voxel_size: float, min_span_ratio: float = 0.75) -
             problems.append(f"the feet are {gap:.2f} m apart (need 0.12 m: legs apart)")
     if problems:
         raise NoSpreadPose("no spread-arms pose: " + "; ".join(problems))
-    # Heading: body x along the hand-to-hand line (tip_a on the subject's right) or the
-    # reverse. The principal axis only finds the hands: with 4 cameras the ghost volume
-    # about the chest tilts it (0.04-0.15 rad off on the CMU clips' first frames, the hand
-    # line 0.01-0.03; docs/initialisation.md).
-    # The centroids of the outer HAND_SPAN of either end, not the finger tips alone:
-    # a few voxels quantise the tips' line to a voxel over the span (0.009 rad on a
-    # perfect 2 cm hull).
+    # Heading: body x along the line between the arms' ends (tip_a on the subject's right)
+    # or the reverse. The principal axis only finds the ends: with 4 cameras the ghost
+    # volume about the chest tilts it (0.04-0.15 rad off on the CMU clips' first frames,
+    # this line 0.01-0.015; docs/initialisation.md). The centroids of the outer HAND_SPAN,
+    # not the finger tips alone, whose few voxels quantise the line to a voxel (0.009 rad
+    # on a perfect 2 cm hull).
     across = (upper[side > hi - HAND_SPAN].mean(axis=0)
               - upper[side < lo + HAND_SPAN].mean(axis=0))[:2]
     heading = (math.atan2(across[1], across[0]) if float(np.linalg.norm(across)) > voxel_size

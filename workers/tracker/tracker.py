@@ -319,8 +319,9 @@ class TrackerSettings:
         Radians: each target's two-link solution turned about the shoulder-wrist line
         by each of these (:func:`swivel_limb`); targets times swivels starts are drawn.
     arm_search_refits : int
-        The starts with the fewest mismatching pixels refitted (SMD,
-        ``retry_iterations``) and judged as the twist starts are, but for the cost:
+        This many starts, those with the fewest mismatching pixels, are refitted (SMD,
+        ``retry_iterations``); a refit is taken by the twist starts' silhouette test
+        (``silhouette_margin``) and the cost test below.
     arm_search_cost_slack : float
         A searched arm's check cost must be at most this times the fit's.
     arm_search_ratio : float, optional
@@ -489,9 +490,6 @@ class TrackerSettings:
                              f"got {self.proposal_start_ratio}")
         for name in ("arm_twists", "arm_swings", "arm_swivels", "arm_search_swivels"):
             object.__setattr__(self, name, tuple(float(t) for t in getattr(self, name)))
-        object.__setattr__(self, "arm_swings", tuple(float(t) for t in self.arm_swings))
-        if not all(math.isfinite(t) for t in self.arm_swings):
-            raise ValueError("arm_swings must be finite radians")
         if (not all(math.isfinite(t) for t in self.arm_twists + self.arm_swings
                     + self.arm_swivels) or self.arm_twist_every < 1):
             raise ValueError("arm_twists, arm_swings and arm_swivels must be finite radians "
@@ -502,11 +500,14 @@ class TrackerSettings:
                 or self.arm_search_refits < 1 or not self.arm_search_swivels
                 or not all(math.isfinite(t) for t in self.arm_search_swivels)):
             raise ValueError(f"arm_search_every must be >= 0 (0: off), arm_search_targets "
-                             f"and arm_search_refits >= 1, arm_search_cost_slack > 0, "
-                             f"arm_search_swivels finite radians (at least one), got "
-                             f"{self.arm_search_every}, {self.arm_search_cost_slack}, "
-                             f"{self.arm_search_targets}, {self.arm_search_refits}, "
-                             f"{self.arm_search_swivels}")
+                             f"and arm_search_refits >= 1, arm_search_cost_slack and "
+                             f"arm_search_ratio > 0, arm_search_swivels finite radians (at "
+                             f"least one); got every={self.arm_search_every}, "
+                             f"targets={self.arm_search_targets}, "
+                             f"refits={self.arm_search_refits}, "
+                             f"cost_slack={self.arm_search_cost_slack}, "
+                             f"ratio={self.arm_search_ratio}, "
+                             f"swivels={self.arm_search_swivels}")
         if self.arm_twist_acceptance not in ("silhouette", "hull"):
             raise ValueError(f"arm_twist_acceptance must be 'silhouette' or 'hull', "
                              f"got {self.arm_twist_acceptance!r}")
@@ -1808,7 +1809,7 @@ class Tracker:
         ``arm_search_cost_slack`` times the fit's. The per-frame fit only descends from
         the prediction: an arm that went into the wrong basin (the upper arm pointing
         the wrong way, an elbow folded while the true one opens) stays there, though
-        the true pose costs less in 3-D and in the silhouettes (docs/tracker.md,
+        the true pose often costs less in 3-D and in the silhouettes (docs/tracker.md,
         "Session 8").
 
         Parameters
