@@ -229,14 +229,16 @@ class BodyModel:
         Whatever is not given is kept; girths are not rescaled with new lengths
         (pass ``BodyShape.for_dimensions(dims)`` for that).
         """
-        return BodyModel(dims or self.dims, shape or self.shape, self._resolution,
-                         build_arm_angle=self._build_angles[0],
-                         build_leg_angle=self._build_angles[1])
+        return self._rebuilt(dims or self.dims, shape or self.shape, self._resolution)
 
     def at_resolution(self, resolution: MeshResolution) -> BodyModel:
         """The same body (lengths, girths, build pose) meshed at another resolution."""
-        return BodyModel(self.dims, self.shape, resolution,
-                         build_arm_angle=self._build_angles[0],
+        return self._rebuilt(self.dims, self.shape, resolution)
+
+    def _rebuilt(self, dims: sk.BodyDimensions, shape: BodyShape,
+                 resolution: MeshResolution) -> BodyModel:
+        """A model of these lengths, girths and mesh resolution in this one's build pose."""
+        return BodyModel(dims, shape, resolution, build_arm_angle=self._build_angles[0],
                          build_leg_angle=self._build_angles[1])
 
     # ------------------------------------------------------------------ kinematics

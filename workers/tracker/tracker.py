@@ -686,10 +686,7 @@ def two_link_ik(model: BodyModel, params: Any, limb: Limb, target: Any) -> F64:
     joints = model.joint_array(p)
     have = joints[end] - joints[root]
     want = goal - joints[root]
-    turn = _smallest_rotation(have, want)
-    torso = sk.rotation_matrix(p[sk.TORSO_R])
-    # The ball rotation lives in the body frame: world = torso @ ball.
-    p[limb.ball] = sk.axis_angle(torso.T @ turn @ torso @ sk.rotation_matrix(p[limb.ball]))
+    _turn_limb(p, limb, _smallest_rotation(have, want))
     return p
 
 
@@ -722,11 +719,19 @@ def swivel_limb(model: BodyModel, params: Any, limb: Limb, angle: float) -> F64:
     if length < 1e-9 or not math.isfinite(angle):
         raise ValueError(f"cannot swivel {limb.name}: root and end coincide or angle "
                          f"{angle!r} is not finite")
-    turn = sk.rotation_matrix(axis / length * angle)
-    torso = sk.rotation_matrix(p[sk.TORSO_R])
-    # As in two_link_ik: world = torso @ ball, and the turn is about a world axis.
-    p[limb.ball] = sk.axis_angle(torso.T @ turn @ torso @ sk.rotation_matrix(p[limb.ball]))
+    _turn_limb(p, limb, sk.rotation_matrix(axis / length * angle))
     return p
+
+
+def _turn_limb(params: F64, limb: Limb, turn: F64) -> None:
+    """Turn the limb in ``params`` (24,), in place, by a world rotation (3, 3) about its root.
+
+    The ball rotation lives in the body frame (world = torso @ ball), so the world turn
+    is carried into it through the torso's rotation.
+    """
+    torso = sk.rotation_matrix(params[sk.TORSO_R])
+    params[limb.ball] = sk.axis_angle(torso.T @ turn @ torso
+                                      @ sk.rotation_matrix(params[limb.ball]))
 
 
 def farthest_points(points: Any, count: int, first: Any) -> F64:
@@ -1835,7 +1840,7 @@ class Tracker:
         s = self.settings
         period = s.arm_search_every
         iterations = 0
-        v = np.asarray(voxels, dtype=np.float64)
+        v: F64 | None = None
         for k, limb in enumerate(LIMBS[:2]):
             if (self._tracked_frames + k * (period // 2)) % period:
                 continue
@@ -1847,6 +1852,9 @@ class Tracker:
                 if fit_cost <= s.arm_search_ratio * level:
                     continue
             side = 1.0 if limb.name[0] == "r" else -1.0
+            if v is None:
+                # Only on the frames an arm is searched: most frames stop at the trigger.
+                v = np.asarray(voxels, dtype=np.float64)
             joints = self.model.joint_array(params)
             root, middle, end = (sk.ALL_JOINTS.index(n) for n in limb.joints[:3])
             reach = float(np.linalg.norm(joints[middle] - joints[root])
@@ -1864,7 +1872,9 @@ class Tracker:
                     start = swivel_limb(self.model, reached, limb, swivel) if swivel else reached
                     starts.append(constrain(start, s.limits))
             self.searches_tried += 1
-            drawn = self._limb_silhouette(v, voxel_size, cameras, params, limb)
+            # The frame's own array: the hull's projection is cached by its identity, and
+            # the twist starts or proposals may have drawn it already.
+            drawn = self._limb_silhouette(voxels, voxel_size, cameras, params, limb)
             fit_count = drawn.mismatch(params)
             counts = np.array([drawn.mismatch(start) for start in starts])
             best, best_count = params, fit_count - s.silhouette_margin
