@@ -66,7 +66,7 @@ class CameraConfig:
 
 #: Back-end specific camera keys, passed through to the back-end (which checks them).
 BACKEND_KEYS = ("width", "height", "offset_x", "offset_y", "api", "fourcc", "discovery",
-                "trigger_activation", "exposure", "camera")
+                "trigger_activation", "exposure", "camera", "control_timeout_s")
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import logging
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -880,6 +882,60 @@ def test_fake_gige_free_run_across_the_frame_id_wrap(fake_gv_camera: str) -> Non
     assert all(b > a for a, b in itertools.pairwise(seqs))
     # Any id the camera skipped is a gap in seq, and counted.
     assert seqs[-1] - seqs[0] + 1 == len(frames) + int(stats["gaps"])
+
+
+#: Holds the fake camera's GigE control privilege until killed (Aravis's heartbeat keeps it).
+HOLDER = """
+import sys, time
+import gi
+gi.require_version("Aravis", "0.8")
+from gi.repository import Aravis
+Aravis.enable_interface("GigEVision")
+camera = Aravis.Camera.new(sys.argv[1])
+print("controller" if camera.get_device().is_controller() else "refused", flush=True)
+time.sleep(120)
+"""
+
+
+@contextlib.contextmanager
+def controlled_elsewhere(address: str) -> Iterator[subprocess.Popen[str]]:
+    """Another process in control of the camera at ``address`` until the block ends."""
+    proc = subprocess.Popen([sys.executable, "-c", HOLDER, address], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "controller"
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_fake_gige_waits_for_the_control_a_dead_controller_held(
+        fake_gv_camera: str, caplog: pytest.LogCaptureFixture) -> None:
+    """GigE control is exclusive, and a controller that dies (SIGKILL) keeps it until the
+    camera's heartbeat timeout (3 s here): opening waits for it, within control_timeout_s."""
+    spec = {"device": fake_gv_camera, "trigger": "software", **NEUTRAL}
+    with controlled_elsewhere(fake_gv_camera):
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError, match=r"\[cameras.cam0\].device: camera "
+                                               r"'127.0.0.1' is controlled by another"):
+            with opened({**spec, "control_timeout_s": 1.0}):
+                pass
+        assert time.monotonic() - t0 >= 1.0
+    # The holder was killed just now, its last heartbeat under a second old: the camera
+    # still refuses a new controller for about two seconds.
+    caplog.set_level(logging.INFO, logger=aravis_source.__name__)
+    t0 = time.monotonic()
+    with opened(spec) as src:
+        waited = time.monotonic() - t0
+        assert len(grab_n(src, 2, software=True)) == 2
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("waiting up to 10 s" in m for m in messages), messages
+    assert any("took control" in m for m in messages), messages
+    assert 0.5 < waited < 10.0, waited
+    with pytest.raises(InputError, match=r"\[cameras.cam0\].control_timeout_s"):
+        make_source({"backend": "aravis", "device": fake_gv_camera, "control_timeout_s": -1},
+                    "cam0")
 
 
 # -- Aravis: the built-in Fake interface -----------------------------------------------------------

@@ -20,12 +20,21 @@ Config table (``[cameras.<name>]``)::
     trigger_line = "Line0"      # hardware trigger: the input line (TriggerSource)
     trigger_activation = "RisingEdge"   # optional: hardware trigger edge
     buffers = 8                 # the stream's buffer pool
+    control_timeout_s = 10.0    # how long opening waits for the GigE control privilege
+                                #   that another controller still holds
 
 Frames: ``seq`` is the camera's frame id (the GigE Vision block id, 16-bit and wrapping on
 GigE Vision 1.x, skipping 0) unwrapped to an increasing count and made relative to the first
 frame, so that every camera of a triggered rig starts at trigger 0; the raw id is kept as
 ``frame_id``. ``t_ns`` is the buffer's system timestamp (host ``CLOCK_REALTIME``, ns, the
 ``time.time_ns()`` clock), or the arrival time where the driver sets none.
+
+GigE Vision gives one application at a time the control privilege. A controller that died
+without releasing it (a grabber killed by SIGKILL or a crash) keeps it until the camera's
+heartbeat timeout expires (``GevHeartbeatTimeout``, 3 s by default), so a restarted grabber
+would find the camera read-only. :meth:`AravisSource.open` therefore asks for the privilege
+again until ``control_timeout_s`` has passed, and then fails with RuntimeError (exit 1: the
+supervisor or systemd tries again later) naming the camera, not with a configuration error.
 
 A camera whose control channel is lost (unplugged, rebooted) makes :meth:`AravisSource.grab`
 raise RuntimeError, so that the worker fails and is restarted.
@@ -84,6 +93,11 @@ _BAYER_TO_BGR: dict[str, int] = {
 }
 
 TRIGGERS = ("free-run", "software", "hardware")
+
+#: How long :meth:`AravisSource.open` waits for the GigE control privilege by default:
+#: over three heartbeat timeouts of 3 s, the GigE Vision default.
+CONTROL_TIMEOUT_S = 10.0
+CONTROL_RETRY_S = 0.25
 
 #: GigE Vision 1.x block ids are 16-bit and skip 0: 1 .. 65535, then 1 again.
 GEV1_ID_PERIOD = 65535
@@ -231,6 +245,7 @@ class AravisSource:
 
         try:
             self._cam = self._connect(arv)
+            self._take_control()
             # A camera left acquiring by a predecessor that crashed (SIGKILL) keeps
             # streaming to the dead process's port: stop it first, so that the acquisition
             # started below streams here (a no-op on an idle camera).
@@ -275,6 +290,31 @@ class AravisSource:
                              "runs GigE Vision discovery, which broadcasts on every network "
                              "interface; give its address, or set discovery = true")
         return arv.Camera.new(self.device)
+
+    def _take_control(self) -> None:
+        device = self._cam.get_device()
+        if not hasattr(device, "is_controller") or device.is_controller():
+            return  # a USB3 Vision or Fake camera, or already in control
+        from gi.repository import GLib
+
+        timeout_s = float(self.settings.get("control_timeout_s", CONTROL_TIMEOUT_S))
+        log.info("%s: camera %r is controlled by another application (or by a grabber that "
+                 "died, until the camera's heartbeat timeout): waiting up to %g s",
+                 self.where, self.device, timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                # Each attempt is a GVCP write with Aravis's own retries (about 2 s); the
+                # camera notices an expired heartbeat only when a packet arrives.
+                if device.take_control():
+                    log.info("%s: took control of camera %r", self.where, self.device)
+                    return
+            except GLib.Error as exc:
+                log.debug("%s: take_control: %s", self.where, exc.message)
+            if time.monotonic() >= deadline:
+                raise RuntimeError(f"{self.where}.device: camera {self.device!r} is controlled "
+                                   f"by another application (still after {timeout_s:g} s)")
+            time.sleep(CONTROL_RETRY_S)
 
     def _configure(self, arv: Any) -> None:
         cam = self._cam
@@ -447,6 +487,12 @@ def from_spec(spec: Mapping[str, Any], camera_name: str, **_: Any) -> AravisSour
         value = spec_field(spec, key, camera_name, (int, float))
         if value is not None:
             settings["gain" if key == "gain_db" else key] = float(value)
+    control_timeout_s = spec_field(spec, "control_timeout_s", camera_name, (int, float))
+    if control_timeout_s is not None:
+        if not 0.0 <= control_timeout_s <= 3600.0:
+            raise InputError(f"[cameras.{camera_name}].control_timeout_s",
+                             f"{control_timeout_s:g} is outside 0 .. 3600 s")
+        settings["control_timeout_s"] = float(control_timeout_s)
     for key in ("pixel_format", "trigger_line", "trigger_activation"):
         value = spec_field(spec, key, camera_name, str)
         if value:  # "" is the config's "not set"
