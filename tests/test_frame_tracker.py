@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -208,6 +209,7 @@ def test_live_shape_refit_runs_in_a_child_process_and_is_taken_up(
         assert not ft.push(frame, frame, hull(bent))[0].result.lost  # tracking goes on
         time.sleep(0.05)
     assert ft.refit_status == "taken" and ft.refit is not None and ft.refit_seconds > 0.0
+    assert ft.refit_outcomes == ["taken"] and ft.refit_mode == "full"
     assert ft.model is not None and ft.tracker is not None and ft.tracker.model is ft.model
     assert abs(ft.model.dims.upper_arm - upper) < 0.5 * abs(table_upper_arm - upper)
     assert child.wait(5.0) == 0 and ft._refit_job is None
@@ -280,24 +282,34 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
                                 tracker=TrackerSettings(smoothing_width=1))
     assert set(settings.refit_joints) == {"l_elbow", "r_elbow", "l_knee", "r_knee"}
     ft = FrameTracker(settings, 0.02, n_cameras=8)
-    # A 4-camera rig is below refit_min_cameras (6): the same frames never refit it.
-    four = FrameTracker(settings, 0.02, n_cameras=4)
+    # A 4-camera rig is below refit_min_cameras (6): the same frames never refit its whole
+    # shape; only its legs' split once a knee bent leg_refit_bend (1.1), unless that is 0.
+    four = FrameTracker(replace(settings, leg_refit_bend=0.0), 0.02, n_cameras=4)
+    legs = FrameTracker(settings, 0.02, n_cameras=4)
     assert settings.refit_min_cameras == 6 and ft.refit_enabled and not four.refit_enabled
+    assert ft.refit_mode == "full" and legs.refit_mode == "legs" and four.refit_mode is None
     assert ft.refit_status == "waiting" and four.refit_status == "off"
     start = spread_arms_params((0.0, 0.0, 0.0), 0.5)
-    for frame in range(14):
+    for frame in range(17):
         p = start.copy()
         p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)       # elbows bend from frame 2
-        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 0.8)        # knees from frame 8
-        ft.push(frame, frame, hull(p))
-        four.push(frame, frame, hull(p))
+        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 1.2)        # knees from frame 8
+        for tracker in (ft, four, legs):
+            tracker.push(frame, frame, hull(p))
         if frame < 10:
             # Frame 9 is the first with the knees at 0.4 rad < refit_bend: still waiting.
             assert ft.refit is None, frame
+        if frame < 13:
+            assert legs.refit_status == "waiting", frame   # knees under 1.1 rad
     assert ft.refit is not None and ft.refit_frame is not None and ft.refit_frame >= 10
     assert ft.refit_status == "taken" and four.refit_status == "off"
     assert four.refit is None and four.tracker is not None and four.tracker.model is four.model
     assert four.model is not None and four.model.dims != ft.model.dims
+    # The subject has the initialisation's legs (a ghost-free hull shows its crotch): the
+    # legs' refit ran over the bent knees and kept them, and waits for a deeper bend.
+    assert legs.refit_attempts == 1 and legs.refit is None and legs.model is not None
+    assert legs.refit_status == "waiting" and legs._leg_refit_needed > 1.0
+    assert legs.model.dims == four.model.dims
     with pytest.raises(ValueError, match="refit_joints"):
         PipelineSettings(refit_joints=("l_wrist",))
     with pytest.raises(ValueError, match="refit_joints"):
@@ -306,6 +318,8 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
         PipelineSettings(refit_bend=-0.1)
     with pytest.raises(ValueError, match="refit_min_cameras"):
         PipelineSettings(refit_min_cameras=-1)
+    with pytest.raises(ValueError, match="leg_refit_bend"):
+        PipelineSettings(leg_refit_bend=-0.1)
     with pytest.raises(ValueError, match="n_cameras"):
         FrameTracker(settings, 0.02, n_cameras=0)
 

@@ -30,7 +30,9 @@ from workers.tracker.init import (
     largest_component,
     measure_hull,
     refit_body,
+    refit_legs,
 )
+from workers.tracker.limits import constrain
 from workers.tracker.mesh import BodyShape
 from workers.tracker.model import BodyModel
 from workers.tracker.pipeline import FrameTracker, PipelineSettings
@@ -522,6 +524,70 @@ def test_several_frame_refit_keeps_a_table_subject() -> None:
     with pytest.raises(ValueError, match=r"hulls\[0\] must have shape"):
         fit_shape_frames(table, BodyShape.for_dimensions(table), poses, [np.zeros((3, 3))],
                          VOXEL)
+
+def _crouch(dims: sk.BodyDimensions, knee: float) -> np.ndarray:
+    """The spread pose crouched: both hips flexed by half the knee bend, the pelvis
+    lowered until the ankles are back at their standing height."""
+    p = sk.spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims)
+    ankle_z = sk.forward_kinematics(p, dims).joints["l_ankle"][2]
+    for sign in (1.0, -1.0):  # the flexion's sign is the one the hip limits keep
+        q = p.copy()
+        q[12] = q[15] = sign * 0.5 * knee
+        q[22] = q[23] = knee
+        if np.allclose(constrain(q), q):
+            break
+    else:
+        raise AssertionError("no feasible crouch")
+    q[2] -= sk.forward_kinematics(q, dims).joints["l_ankle"][2] - ankle_z
+    return q
+
+
+def test_leg_refit_finds_legs_the_spread_pose_could_not_show() -> None:
+    # Legs 8 % longer than the table's at the same stature (the spine shorter), as the
+    # CMU subjects: tracked with the table's legs, two crouches show the hips.
+    table = dimensions_for_height(1.6)
+    leg = table.thigh + table.shank
+    dims = replace(table, thigh=table.thigh * 1.08, shank=table.shank * 1.08,
+                   spine=table.spine - 0.08 * leg)
+    subject = BodyModel(dims, resolution=FIT_RESOLUTION)
+    truths = [_crouch(dims, 1.2), _crouch(dims, 1.5)]
+    hulls = [perfect_hull(subject, p) for p in truths]
+    poses = [_crouch(table, 1.2), _crouch(table, 1.5)]  # as tracked with the table's legs
+    shape = BodyShape.for_dimensions(table)
+    fit = refit_legs(table, shape, poses, hulls, VOXEL, iterations=5, splits=(1.0, 1.04, 1.08))
+    assert fit.factors == {"legs": 1.08}
+    assert fit.dims.thigh == pytest.approx(dims.thigh) and fit.dims.spine == pytest.approx(
+        dims.spine)
+    assert fit.dims.upper_arm == table.upper_arm and fit.shape == shape  # nothing else moves
+    assert fit.cost < fit.start_cost
+    hips = [sk.ALL_JOINTS.index(j) for j in ("l_hip", "r_hip")]
+    refitted = BodyModel(fit.dims, fit.shape, FIT_RESOLUTION)
+    start = BodyModel(table, shape, FIT_RESOLUTION)
+    for k, p in enumerate(truths):
+        truth = subject.joint_array(p)[hips]
+        before = np.linalg.norm(start.joint_array(poses[k])[hips] - truth, axis=1)
+        after = np.linalg.norm(refitted.joint_array(fit.poses[k])[hips] - truth, axis=1)
+        assert before.min() > 0.04 and after.max() < 0.3 * before.min(), (before, after)
+    # A split must win by split_margin; an unreachable one keeps the legs.
+    kept = refit_legs(table, shape, poses, hulls, VOXEL, iterations=5, splits=(1.0, 1.08),
+                      split_margin=0.9)
+    assert kept.factors == {"legs": 1.0} and kept.dims == table
+    with pytest.raises(ValueError, match="split_margin"):
+        refit_legs(table, shape, poses, hulls, VOXEL, split_margin=1.0)
+    with pytest.raises(ValueError, match="no leg split is feasible"):
+        refit_legs(table, shape, poses, hulls, VOXEL, splits=(5.0,))
+
+
+def test_leg_refit_keeps_the_legs_of_a_table_subject() -> None:
+    table = dimensions_for_height(1.75)
+    subject = BodyModel(table, resolution=FIT_RESOLUTION)
+    poses = [_crouch(table, 1.0), _crouch(table, 1.4)]
+    hulls = [perfect_hull(subject, p) for p in poses]
+    fit = refit_legs(table, BodyShape.for_dimensions(table), poses, hulls, VOXEL, iterations=5,
+                     splits=(1.0, 0.96, 1.04, 1.08))
+    assert fit.factors == {"legs": 1.0} and fit.dims == table
+    np.testing.assert_allclose(fit.poses[1][:3], poses[1][:3], atol=0.01)
+
 
 # -- re-initialisation after a lost track ------------------------------------------------------
 

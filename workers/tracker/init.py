@@ -918,7 +918,7 @@ class FramesFit:
 def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                      hulls: Sequence[Any], voxel_size: float, iterations: int = 10,
                      outside_offset: float | None = None, prior_scale: float = 0.003,
-                     reach_sd: float | None = None) -> FramesFit:
+                     reach_sd: float | None = None, free_shape: bool = True) -> FramesFit:
     """Refit the body shape jointly over several frames, each frame's pose refined too.
 
     The spread-arms frame cannot show where the elbow (or the knee) lies along a
@@ -952,6 +952,9 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
         Relative standard deviation of a prior keeping the arm's reach
         (upper arm + forearm + hand) at that of ``dims`` -- the spread-arms frame
         measures the reach well, the bent frames only the split; None: no such prior.
+    free_shape : bool
+        False: the shape stays that of ``dims`` and ``shape`` and only the poses are
+        fitted (:func:`refit_legs` compares whole bodies that way).
 
     Returns
     -------
@@ -1014,9 +1017,14 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
             G[pk] = g[:n_pose] / n_frames
             G[sh] += g[n_pose:] / n_frames
         if H is not None and G is not None:
-            H[n_frames * n_pose:, n_frames * n_pose:] += (np.diag(dprior * dprior)
-                                                          + np.outer(reach_row, reach_row))
-            G[n_frames * n_pose:] += dprior * prior + reach_row * float(reach_row @ (theta - 1.0))
+            sh = slice(n_frames * n_pose, n_all)
+            H[sh, sh] += np.diag(dprior * dprior) + np.outer(reach_row, reach_row)
+            G[sh] += dprior * prior + reach_row * float(reach_row @ (theta - 1.0))
+            if not free_shape:  # the shape's rows decoupled: its step is zero
+                H[sh, :] = 0.0
+                H[:, sh] = 0.0
+                H[sh, sh] = np.eye(n_theta)
+                G[sh] = 0.0
         return cost, H, G
 
     theta = np.ones(n_theta)
@@ -1106,6 +1114,96 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
     return replace(final, start_cost=base.start_cost)
 
 
+#: Leg lengths :func:`refit_legs` compares: factors on the thigh and the shank, the
+#: spine shortened by as much (the stature kept). Where the spread-arms hull does not show
+#: the crotch (four diagonal cameras see the legs overlap) the initialisation keeps the
+#: table's split, and the CMU subjects' legs are 7-8 % longer than that.
+LEG_SPLITS: tuple[float, ...] = (1.0, 0.96, 1.04, 1.08, 1.12)
+#: How much lower (a fraction) the best split's data cost must be than the current
+#: legs' to replace them. Measured over the two most bent knee frames, tracked poses,
+#: 4 cameras: the CMU subjects whose legs the initialisation got 7 % short prefer
+#: longer legs by 4.6-5.5 %; takes whose legs it got right prefer a change by at most
+#: 1.2 % (``walk_circle``: x0.92).
+LEG_SPLIT_MARGIN = 0.03
+
+
+def _lift_for_legs(dims: sk.BodyDimensions, params: F64, factor: float) -> F64:
+    """``params`` with the pelvis raised as legs ``factor`` times longer raise it: by the
+    height change of the lower foot's leg (hip over ankle), metres."""
+    joints = sk.forward_kinematics(params, dims).joints
+    side = min(("l", "r"), key=lambda k: float(joints[f"{k}_ankle"][2]))
+    out = params.copy()
+    out[2] += (factor - 1.0) * max(float(joints[f"{side}_hip"][2] - joints[f"{side}_ankle"][2]),
+                                   0.0)
+    return out
+
+
+def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
+               hulls: Sequence[Any], voxel_size: float, iterations: int = 8,
+               splits: Sequence[float] = LEG_SPLITS,
+               split_margin: float = LEG_SPLIT_MARGIN) -> FramesFit:
+    """The split of the stature between the legs and the spine, chosen over bent frames.
+
+    Each split of ``splits`` (thigh and shank times the factor, the spine shorter by the
+    legs' gain) is posed on every frame (:func:`fit_shape_frames` with the shape held,
+    the pelvis first raised by the legs' gain) and scored by the frames' mean data cost.
+    Only a split that beats the first, ``dims`` itself, by ``split_margin`` replaces it.
+    Meant for frames where the knees bend (a straight leg hardly shows its hip joint; a
+    knee bent by a radian does) on rigs too sparse for :func:`refit_body`: only three
+    lengths change, in a few discrete steps, so a hull's ghost volume cannot reshape the
+    hips or the arms as a free fit can.
+
+    Parameters
+    ----------
+    dims, shape, poses, hulls, voxel_size
+        As in :func:`fit_shape_frames`.
+    iterations : int
+        Levenberg-Marquardt steps posing each split.
+    splits : sequence of float
+        Leg factors; the first should be 1 (the current legs).
+    split_margin : float
+        The fraction of the first split's data cost a later one must gain.
+
+    Returns
+    -------
+    FramesFit
+        The chosen split's fit (``factors``: ``{"legs": factor}``; ``start_cost``: the
+        cost of ``dims`` and ``poses`` unchanged).
+
+    Raises
+    ------
+    ValueError
+        When no split is feasible (the spine would halve) or ``split_margin`` is not in
+        [0, 1).
+    """
+    from workers.tracker.limits import constrain
+
+    if not 0.0 <= split_margin < 1.0:
+        raise ValueError(f"split_margin must be in [0, 1), got {split_margin}")
+    leg = dims.thigh + dims.shank
+    base: FramesFit | None = None
+    best: FramesFit | None = None
+    for factor in splits:
+        spine = dims.spine - (factor - 1.0) * leg
+        if spine < 0.5 * dims.spine:
+            continue
+        start = replace(dims, thigh=dims.thigh * factor, shank=dims.shank * factor,
+                        spine=spine)
+        lifted = [_lift_for_legs(dims, constrain(check_params(p)), factor) for p in poses]
+        fit = fit_shape_frames(start, shape, lifted, hulls, voxel_size, iterations,
+                               free_shape=False)
+        fit = replace(fit, factors={"legs": float(factor)})
+        if base is None:
+            base = fit
+        elif fit.data_cost < base.data_cost * (1.0 - split_margin) and (
+                best is None or fit.data_cost < best.data_cost):
+            best = fit
+    if base is None:
+        raise ValueError("no leg split is feasible for these dimensions")
+    chosen = best if best is not None else base
+    return replace(chosen, start_cost=base.start_cost)
+
+
 def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
                refine_rounds: int = 3, max_distance: float = 0.15,
                shape: bool = True, final_smd: bool = False) -> Initialisation:
@@ -1172,6 +1270,8 @@ __all__ = [
     "FIT_GIRTHS",
     "FIT_LENGTHS",
     "FIT_RESOLUTION",
+    "LEG_SPLITS",
+    "LEG_SPLIT_MARGIN",
     "START_HANDS",
     "START_LEGS",
     "START_TIE",
@@ -1190,4 +1290,5 @@ __all__ = [
     "measure_hull",
     "refine",
     "refit_body",
+    "refit_legs",
 ]

@@ -26,6 +26,10 @@ With ``PipelineSettings.refit_after`` > 0 the body shape is refitted once over t
 initialisation frame and the frames where the elbows and knees bent most, on rigs of
 ``refit_min_cameras`` (6) or more: it helps the 8-camera clips but loses legs on
 ``walk_circle`` with 4 cameras (docs/initialisation.md, 3b; see :class:`FrameTracker`).
+Sparser rigs get a narrower refit instead (``leg_refit_bend``): once a knee bent,
+the split of the stature between the legs and the spine is chosen among a few
+(:func:`workers.tracker.init.refit_legs`), which is what four diagonal cameras cannot
+show in the spread-arms pose.
 Live it runs in a child process, so that it does not hold the tracking thread's
 interpreter lock for its seconds of Python.
 
@@ -37,6 +41,7 @@ from the initialised pose on the newest hull once the thread is done.
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import subprocess
@@ -67,6 +72,7 @@ from workers.tracker.init import (
     measure_hull,
     refine,
     refit_body,
+    refit_legs,
 )
 from workers.tracker.model import BodyModel
 from workers.tracker.objective import Objective
@@ -75,6 +81,12 @@ from workers.tracker.tracker import FrameResult, Tracker, TrackerSettings, Traje
 #: The hinges whose most bent frames the shape refit may use (``PipelineSettings.refit_joints``),
 #: by name: their index in ``params``.
 REFIT_JOINTS: dict[str, int] = {"l_elbow": 20, "r_elbow": 21, "l_knee": 22, "r_knee": 23}
+#: The hinges whose most bent frames the legs' refit uses (``refit_mode`` "legs").
+LEG_REFIT_JOINTS: tuple[str, ...] = ("l_knee", "r_knee")
+#: After a legs' refit that kept the legs, the next waits for a knee bent this much
+#: (radians) more than the deepest bend it saw: at 0.6-0.9 rad the splits' costs differ
+#: by about 1 % on the CMU clips, at 1.4-1.6 rad by 5 %.
+LEG_REFIT_STEP = 0.3
 
 #: A shape refit that changes no segment length by this fraction is not taken up (a new
 #: model restarts the tracker's samplers for nothing).
@@ -134,6 +146,13 @@ class PipelineSettings:
         says how many: ``FrameTracker(n_cameras=...)``; :class:`TakePipeline` and the
         service do). With 4 cameras the hull's ghost volume lets a bent frame's wrong
         pose choose the lengths (docs/initialisation.md, 3b); 0 = any rig.
+    leg_refit_bend : float
+        On rigs below ``refit_min_cameras`` (``refit_after`` and ``refine_shape`` as
+        above): once a knee bent at least this much (radians), the legs' share of
+        the stature is chosen over the knees' most bent frames past it (and again after
+        each choice that kept them, once a knee bent :data:`LEG_REFIT_STEP` more)
+        (:func:`workers.tracker.init.refit_legs`); 0 = never. A knee bent a radian
+        shows where the hip joint is; the walk's 0.3-0.5 rad, with four views, hardly.
     """
 
     resolution: int = 128
@@ -159,6 +178,7 @@ class PipelineSettings:
     refit_bend: float = 0.3
     refit_joints: tuple[str, ...] = ("l_elbow", "r_elbow", "l_knee", "r_knee")
     refit_min_cameras: int = 6
+    leg_refit_bend: float = 1.1
 
     def __post_init__(self) -> None:
         unknown = set(self.refit_joints) - set(REFIT_JOINTS)
@@ -169,6 +189,9 @@ class PipelineSettings:
             raise ValueError(f"refit_after, refit_bend and refit_min_cameras must be "
                              f"non-negative, got {self.refit_after}, {self.refit_bend} and "
                              f"{self.refit_min_cameras}")
+        if not 0.0 <= self.leg_refit_bend <= math.pi:
+            raise ValueError(f"leg_refit_bend must be in 0 .. pi radians, got "
+                             f"{self.leg_refit_bend}")
 
 
 @dataclass(frozen=True)
@@ -289,11 +312,18 @@ class FrameTracker:
             n_cameras = len(self.cameras)
         if n_cameras is not None and n_cameras < 1:
             raise ValueError(f"n_cameras must be a positive number of cameras, got {n_cameras}")
-        #: Whether the shape refit may run: ``refit_after`` > 0, ``refine_shape`` and a
-        #: rig of at least ``refit_min_cameras`` (not checked when ``n_cameras`` is None).
-        self.refit_enabled = (settings.refit_after > 0 and settings.refine_shape
-                              and (n_cameras is None
-                                   or n_cameras >= settings.refit_min_cameras))
+        #: Which shape refit may run: ``"full"`` (:func:`refit_body`; ``refit_after`` > 0,
+        #: ``refine_shape`` and a rig of at least ``refit_min_cameras``, not checked when
+        #: ``n_cameras`` is None), ``"legs"`` (:func:`refit_legs`, on a sparser rig, with
+        #: ``leg_refit_bend`` > 0) or None.
+        self.refit_mode: str | None = None
+        if settings.refit_after > 0 and settings.refine_shape:
+            if n_cameras is None or n_cameras >= settings.refit_min_cameras:
+                self.refit_mode = "full"
+            elif settings.leg_refit_bend > 0.0:
+                self.refit_mode = "legs"
+        #: Whether a shape refit may run (either mode).
+        self.refit_enabled = self.refit_mode is not None
         self.voxel_size = float(voxel_size)
         self.on_no_spread = on_no_spread
         self.background_init = background_init
@@ -332,6 +362,13 @@ class FrameTracker:
         # Stored frames, name -> (elbow bend, voxels, params); "init" has bend 0.
         self._refit_store: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
         self._tracked_since_init = 0
+        #: The knee bend (radians) the next legs' refit waits for: ``leg_refit_bend``,
+        #: then, after each refit that kept the legs, a deeper bend than it saw.
+        self._leg_refit_needed = settings.leg_refit_bend
+        #: How many shape refits ran (either mode).
+        self.refit_attempts = 0
+        #: What each finished refit came to, in order: "taken", "kept" or "failed".
+        self.refit_outcomes: list[str] = []
         self._refit_state = "waiting"  # "running", "done", "failed", "abandoned"
         self._refit_job: subprocess.Popen[bytes] | None = None  # the live refit's process
         self._refit_waiter: threading.Thread | None = None  # and the thread waiting for it
@@ -349,17 +386,19 @@ class FrameTracker:
     def refit_status(self) -> str:
         """Where the shape refit stands.
 
-        ``"off"`` (not enabled: ``refit_after`` 0, no ``refine_shape`` or too few
-        cameras), ``"waiting"`` (for the frames), ``"running"``, ``"taken"`` (the
-        tracker goes on with the refitted model since :attr:`refit_frame`), ``"kept"`` (it
-        ran and changed no length enough: the model is kept), ``"failed"`` (live only:
+        ``"off"`` (not enabled: ``refit_after`` 0, no ``refine_shape``, or a rig below
+        ``refit_min_cameras`` with ``leg_refit_bend`` 0), ``"waiting"`` (for the frames; also after a legs' refit that kept the
+        legs, for a deeper bend; :attr:`refit_outcomes` lists what each came to),
+        ``"running"``, ``"taken"`` (the tracker goes on with
+        the refitted model since :attr:`refit_frame`), ``"kept"`` (it ran and changed no
+        length enough: the model is kept), ``"failed"`` (live only:
         :attr:`refit_error` says why; the model is kept) or ``"abandoned"``
         (:meth:`close` or :meth:`flush` ended it while it ran).
         """
         if not self.refit_enabled:
             return "off"
         if self._refit_state == "done":
-            return "taken" if self.refit_frame is not None else "kept"
+            return self.refit_outcomes[-1]
         return self._refit_state
 
     def push(self, frame: int, t_ns: int, voxels: np.ndarray | None,
@@ -486,26 +525,43 @@ class FrameTracker:
         if self._refit_state != "waiting" or not self.refit_enabled:
             return
         self._tracked_since_init += 1
+        joints, needed = ((s.refit_joints, s.refit_bend) if self.refit_mode == "full"
+                          else (LEG_REFIT_JOINTS, self._leg_refit_needed))
         kept: np.ndarray | None = None  # one copy when a frame is kept for several hinges
-        for name in s.refit_joints:
+        for name in joints:
             bend = float(params[REFIT_JOINTS[name]])
             if name not in self._refit_store or bend > self._refit_store[name][0]:
                 kept = np.array(voxels, copy=True) if kept is None else kept
                 self._refit_store[name] = (bend, kept, params.copy())
-        bends = [self._refit_store[name][0] for name in s.refit_joints]
-        if (self._tracked_since_init >= s.refit_after and min(bends) >= s.refit_bend
-                and "init" in self._refit_store):
+        bends = [self._refit_store[name][0] for name in joints]
+        # Every hinge must have shown its split for the full refit; one bent knee shows
+        # where the hips are for both legs.
+        reached = min(bends) if self.refit_mode == "full" else max(bends)
+        if (self._tracked_since_init >= s.refit_after and reached >= needed
+                and ("init" in self._refit_store or self.refit_mode == "legs")):
             self._start_refit()
 
     def _start_refit(self) -> None:
         assert self.initialisation is not None
         model = self.initialisation.model
         stored: list[tuple[np.ndarray, np.ndarray]] = []
-        for _, voxels, params in self._refit_store.values():
+        for name, (bend, voxels, params) in self._refit_store.items():
+            # The spread-arms frame shows no hip joint (where four diagonal views see the
+            # legs overlap, its ghost volume prefers the table's legs), nor does a knee
+            # bent less than leg_refit_bend (at 0.4-0.7 rad the ghost prefers short legs).
+            if self.refit_mode == "legs" and (name == "init"
+                                              or bend < self.settings.leg_refit_bend):
+                continue
             if not any(v is voxels for v, _ in stored):
                 stored.append((voxels, params))
-        self._refit_store.clear()
+        if self.refit_mode == "legs":
+            # Kept for a later attempt, should this one keep the legs.
+            bend = max(self._refit_store[name][0] for name in LEG_REFIT_JOINTS)
+            self._leg_refit_needed = bend + LEG_REFIT_STEP
+        else:
+            self._refit_store.clear()
         self._refit_state = "running"
+        self.refit_attempts += 1
         poses = [p for _, p in stored]
         hulls = [v for v, _ in stored]
         self._refit_started = time.perf_counter()
@@ -514,7 +570,8 @@ class FrameTracker:
             return
         output: tuple[FramesFit, BodyModel] | BaseException
         try:
-            fit = refit_body(model.dims, model.shape, poses, hulls, self.voxel_size)
+            refit = refit_legs if self.refit_mode == "legs" else refit_body
+            fit = refit(model.dims, model.shape, poses, hulls, self.voxel_size)
             output = (fit, model.with_shape(fit.dims, fit.shape))
         except Exception as exc:  # raised by _collect_refit, as the live path's
             output = exc
@@ -524,7 +581,7 @@ class FrameTracker:
     def _start_refit_child(self, model: BodyModel, poses: list[np.ndarray],
                            hulls: list[np.ndarray]) -> None:
         """The live refit in :mod:`workers.tracker.refit_child`; a thread waits for it."""
-        job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE),
+        job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE, self.refit_mode),
                            protocol=pickle.HIGHEST_PROTOCOL)
         # The child imports this package from where the parent did, installed or not.
         env = dict(os.environ)
@@ -568,14 +625,22 @@ class FrameTracker:
             # Live, a failed refit costs its gain, not the tracking: the model is kept.
             self._refit_state = "failed"
             self.refit_error = str(output)
+            self.refit_outcomes.append("failed")
             return
         fit, model = output
         old_dims = self.initialisation.model.dims if self.initialisation is not None else None
         changes = [abs(getattr(fit.dims, name) / getattr(old_dims, name) - 1.0)
                    for name in ("spine", "upper_arm", "forearm", "hand", "thigh", "shank")
                    ] if old_dims is not None else []
-        if not fit.cost < fit.start_cost or max(changes, default=0.0) < REFIT_MIN_CHANGE:
-            return
+        taken = fit.cost < fit.start_cost and max(changes, default=0.0) >= REFIT_MIN_CHANGE
+        self.refit_outcomes.append("taken" if taken else "kept")
+        if taken:
+            self._take_up(fit, model, frame)
+        if self.refit_mode == "legs" and not taken and self._leg_refit_needed <= math.pi:
+            # A deeper bend shows the hips better: tried again when one comes.
+            self._refit_state = "waiting"
+
+    def _take_up(self, fit: FramesFit, model: BodyModel, frame: int) -> None:
         old = self.tracker
         assert old is not None and self.initialisation is not None
         colour = old.colour if (old.colour is None or len(old.colour.vertex_class)

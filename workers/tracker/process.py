@@ -97,16 +97,22 @@ def warm_up(settings: PipelineSettings, voxel_size: float, rig: Rig | None = Non
 
 
 def log_refit(stream: FrameTracker) -> None:
-    """Say when the shape refit starts, and what it changed (on the log, once each)."""
-    status = stream.refit_status
-    if status == "running" and stream.background_init:
-        log("tracker", "shape refit started over the most bent frames (in a child process)")
-    elif status == "failed":
+    """Say when a shape refit starts, and what it came to (on the log, once each)."""
+    if stream.refit_status == "running":
+        if stream.background_init:
+            what = "legs' split" if stream.refit_mode == "legs" else "shape"
+            log("tracker", f"{what} refit started over the most bent frames (in a child "
+                           "process)")
+        return
+    if not stream.refit_outcomes:
+        return
+    outcome = stream.refit_outcomes[-1]
+    if outcome == "failed":
         log("tracker", f"shape refit failed, the model is kept: {stream.refit_error}", 4)
-    elif status == "kept":
+    elif outcome == "kept":
         log("tracker", f"shape refit done in {stream.refit_seconds:.1f} s: "
                        "no length changed enough, the model is kept")
-    elif status == "taken" and stream.refit is not None:
+    elif stream.refit is not None:
         dims = stream.refit.dims
         lengths = ", ".join(f"{name.replace('_', ' ')} {getattr(dims, name):.3f}"
                             for name in ("upper_arm", "forearm", "thigh", "shank", "spine"))
@@ -227,11 +233,11 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                          "arrays": [a.copy() for a in msg.arrays] if forward_hull else []}
                 frame = int(msg.header.get("frame", msg.seq))
                 tracked_before = stream.tracker is not None
-                refit_before = stream.refit_status
+                refit_before = (stream.refit_status, len(stream.refit_outcomes))
                 publish(stream.push(frame, msg.t_ns, voxels, colours,
                                     dict(msg.header.get("ms", {})), extra,
                                     msg.header.get("cameras") if rig is not None else None))
-                if stream.refit_status != refit_before:
+                if (stream.refit_status, len(stream.refit_outcomes)) != refit_before:
                     log_refit(stream)
                 if tracked_before and voxels is not None:
                     # This thread's CPU time: what tracking costs, whatever else shares the

@@ -4,7 +4,9 @@
 several-frame shape refit here rather than on a thread: the refit is seconds of Python
 around small arrays, and a thread would hold the tracking thread's interpreter lock
 for most of them. The protocol is one pickle each way over the pipes the parent made:
-stdin carries ``(model, poses, hulls, voxel_size, nice)``, stdout gets back
+stdin carries ``(model, poses, hulls, voxel_size, nice, mode)`` (mode ``"full"``:
+:func:`~workers.tracker.init.refit_body`, ``"legs"``:
+:func:`~workers.tracker.init.refit_legs`), stdout gets back
 ``("ok", (fit, refitted_model))`` or ``("error", message)``. A fresh interpreter, not a
 fork, so the parent's sockets and threads stay its own; it lowers its own priority by
 ``nice`` and exits as soon as its parent is gone (a watchdog thread), so it cannot
@@ -31,15 +33,16 @@ def main() -> int:
     """Read the job from stdin, refit, write the result to stdout."""
     parent = os.getppid()
     threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
-    model, poses, hulls, voxel_size, nice = pickle.load(sys.stdin.buffer)
+    model, poses, hulls, voxel_size, nice, mode = pickle.load(sys.stdin.buffer)
     try:
         os.nice(int(nice))
     except OSError:  # not permitted: run at the parent's priority
         pass
-    from workers.tracker.init import refit_body
+    from workers.tracker.init import refit_body, refit_legs
 
     try:
-        fit = refit_body(model.dims, model.shape, poses, hulls, voxel_size)
+        refit = refit_legs if mode == "legs" else refit_body
+        fit = refit(model.dims, model.shape, poses, hulls, voxel_size)
         reply: tuple[str, object] = ("ok", (fit, model.with_shape(fit.dims, fit.shape)))
     except Exception as exc:  # reported to the parent, which raises it on its thread
         reply = ("error", f"{type(exc).__name__}: {exc}")
