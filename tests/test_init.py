@@ -589,6 +589,22 @@ def test_leg_refit_keeps_the_legs_of_a_table_subject() -> None:
     np.testing.assert_allclose(fit.poses[1][:3], poses[1][:3], atol=0.01)
 
 
+def test_the_live_refit_child_runs_the_legs_refit() -> None:
+    """The live path: the legs' refit in ``workers.tracker.refit_child``, one pickle each way."""
+    import pickle
+    import subprocess
+    import sys
+
+    table = dimensions_for_height(1.7)
+    model = BodyModel(table, resolution=FIT_RESOLUTION)
+    poses = [_crouch(table, 1.3)]
+    job = (model, poses, [perfect_hull(model, poses[0])], VOXEL, 0, "legs")
+    proc = subprocess.run([sys.executable, "-m", "workers.tracker.refit_child"],
+                          input=pickle.dumps(job), capture_output=True, timeout=300, check=True)
+    status, (fit, refitted) = pickle.loads(proc.stdout)
+    assert status == "ok" and fit.factors == {"legs": 1.0} and refitted.dims == table
+
+
 # -- re-initialisation after a lost track ------------------------------------------------------
 
 def test_reinitialises_after_the_subject_vanishes_and_comes_back_elsewhere(

@@ -387,11 +387,11 @@ class FrameTracker:
         """Where the shape refit stands.
 
         ``"off"`` (not enabled: ``refit_after`` 0, no ``refine_shape``, or a rig below
-        ``refit_min_cameras`` with ``leg_refit_bend`` 0), ``"waiting"`` (for the frames; also after a legs' refit that kept the
-        legs, for a deeper bend; :attr:`refit_outcomes` lists what each came to),
-        ``"running"``, ``"taken"`` (the tracker goes on with
-        the refitted model since :attr:`refit_frame`), ``"kept"`` (it ran and changed no
-        length enough: the model is kept), ``"failed"`` (live only:
+        ``refit_min_cameras`` with ``leg_refit_bend`` 0), ``"waiting"`` (for the frames;
+        also after a legs' refit that kept the legs, for a deeper bend;
+        :attr:`refit_outcomes` lists what each came to), ``"running"``, ``"taken"`` (the
+        tracker goes on with the refitted model since :attr:`refit_frame`), ``"kept"``
+        (it ran and changed no length enough: the model is kept), ``"failed"`` (live only:
         :attr:`refit_error` says why; the model is kept) or ``"abandoned"``
         (:meth:`close` or :meth:`flush` ended it while it ran).
         """
