@@ -12,6 +12,7 @@ The fields, with their defaults, are documented in ``configs/replay.toml``.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -109,7 +110,10 @@ class TrackerConfig:
     ``smoothing`` is the width of the output's centred moving average with ``replay --pace
     fast`` (as ``track``); ``live_smoothing`` its width live (cameras, ``--pace realtime``),
     where a width w holds every pose (w - 1) / 2 frames: 1 (off) by default, so that the
-    published pose is not 67 ms (two frames at 30 fps) late.
+    published pose is not 67 ms (two frames at 30 fps) late. ``shape_refit`` lets the
+    tracker refit the body's lengths from bent frames (with 6 cameras or more the whole
+    shape, with fewer the legs' split once a knee bends ``leg_refit_bend`` radians;
+    docs/initialisation.md 3b and 3e); ``leg_refit_bend`` 0 turns the legs' one off.
     """
 
     optimizer: str = "smd"
@@ -121,6 +125,8 @@ class TrackerConfig:
     init_frames: int = 60
     reinit_after: int = 5
     limits: str = "anatomical"
+    shape_refit: bool = True
+    leg_refit_bend: float = 1.1
 
 
 @dataclass(frozen=True)
@@ -408,7 +414,11 @@ def parse_config(data: Mapping[str, Any], source: str, base: Path,
         live_smoothing=t.positive("live_smoothing", int, 1),
         seed=t.get("seed", int, 0), init_frames=t.positive("init_frames", int, 60),
         reinit_after=t.positive("reinit_after", int, 5),
-        limits=t.choice("limits", JOINT_LIMITS, "anatomical"))
+        limits=t.choice("limits", JOINT_LIMITS, "anatomical"),
+        shape_refit=t.get("shape_refit", bool, True),
+        leg_refit_bend=t.positive("leg_refit_bend", float, 1.1, strict=False))
+    if tracker.leg_refit_bend > math.pi:
+        raise t.error("leg_refit_bend", f"{tracker.leg_refit_bend} must be <= pi (radians)")
     if tracker.smoothing % 2 == 0:
         raise t.error("smoothing", f"{tracker.smoothing} must be odd")
     if tracker.live_smoothing % 2 == 0:

@@ -90,6 +90,9 @@ def _first_camera_keys(path: Path, upto: int) -> set[str]:
     ('[sync]\nmissing = "wait"', "[sync].missing", "not one of complete, drop"),
     ("[tracker]\nsmoothing = 4", "[tracker].smoothing", "must be odd"),
     ('[tracker]\nlimits = "yoga"', "[tracker].limits", "not one of anatomical, athletic"),
+    ("[tracker]\nleg_refit_bend = -0.5", "[tracker].leg_refit_bend", "must be >= 0"),
+    ("[tracker]\nleg_refit_bend = 4.0", "[tracker].leg_refit_bend", "must be <= pi"),
+    ("[tracker]\nshape_refit = 1", "[tracker].shape_refit", "is not bool"),
     ("[supervisor]\nheartbeat_timeout_s = 0.1", "[supervisor].heartbeat_timeout_s",
      "must exceed heartbeat_s"),
     ("[volume]\nmin = [0, 0, 0]\nmax = [1, 1]", "[volume].max", "three numbers"),
@@ -117,6 +120,17 @@ def test_joint_limit_presets_reach_the_tracker() -> None:
     athletic = _parse('[tracker]\nlimits = "athletic"')
     assert pipeline_settings(athletic).tracker.limits == JointLimits.athletic()
     assert pipeline_settings(_parse("")).tracker.limits == JointLimits()
+
+
+def test_shape_refit_settings_reach_the_tracker() -> None:
+    from workers.tracker.pipeline import PipelineSettings
+    from workers.tracker.process import pipeline_settings
+
+    default = pipeline_settings(_parse(""))
+    assert default.refit_after == PipelineSettings.refit_after > 0
+    assert default.leg_refit_bend == 1.1
+    off = pipeline_settings(_parse("[tracker]\nshape_refit = false\nleg_refit_bend = 0"))
+    assert off.refit_after == 0 and off.leg_refit_bend == 0.0
 
 
 def test_load_config_errors_name_the_file(tmp_path: Path) -> None:

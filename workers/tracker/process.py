@@ -27,10 +27,11 @@ hull's ``cameras``: the arm twist starts judge their refits by the hull's projec
 them (workers/tracker/silhouette.py).
 
 With 6 cameras or more (``refit_min_cameras``) the body shape is refitted once over the
-most bent frames (``FrameTracker``'s shape refit; the rig's size comes from the first hull's
-``cameras`` and ``missing``). Live it runs in a child process (:mod:`workers.tracker.refit_child`,
-seconds) while this loop goes on tracking with the old model; fast, in the loop. Its start
-and outcome are logged.
+most bent frames, with fewer the legs' split once a knee bends ``[tracker].leg_refit_bend``
+(``FrameTracker``'s shape refit; the rig's size comes from the first hull's ``cameras``
+and ``missing``; ``[tracker].shape_refit`` false: neither). Live it runs in a child
+process (:mod:`workers.tracker.refit_child`, seconds) while this loop goes on tracking with
+the old model; fast, in the loop. Its start and outcome are logged.
 """
 
 from __future__ import annotations
@@ -134,6 +135,8 @@ def pipeline_settings(config: ServiceConfig) -> PipelineSettings:
         resolution=config.volume.resolution, footprint=config.volume.footprint,
         fov=config.volume.fov, min_views=config.volume.min_views,
         colour=t.colour, seed=t.seed, init_frames=t.init_frames, reinit_after=t.reinit_after,
+        refit_after=PipelineSettings.refit_after if t.shape_refit else 0,
+        leg_refit_bend=t.leg_refit_bend,
         tracker=TrackerSettings(optimizer=t.optimizer, sampling=t.sampling,
                                 smoothing_width=t.live_smoothing if config.live
                                 else t.smoothing, limits=limits_preset(t.limits)))
