@@ -324,6 +324,25 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
         FrameTracker(settings, 0.02, n_cameras=0)
 
 
+def test_the_legs_refit_keeps_no_frame_of_a_failed_fit() -> None:
+    # A frame whose check cost is far above the recent ones (a failure can bend a knee the
+    # subject did not) is not kept for the legs' refit; a fitting one is.
+    from workers.tracker.pipeline import LEG_REFIT_COST_RATIO
+
+    ft = FrameTracker(PipelineSettings(refit_after=1000), 0.02, n_cameras=4)
+    assert ft.refit_mode == "legs"
+    hull = np.zeros((20, 3), np.float32)
+    straight = np.zeros(24)
+    bent = straight.copy()
+    bent[22] = 1.5
+    for frame in range(10):
+        ft._observe(frame, hull, straight, 0.01)
+    ft._observe(10, hull, bent, 0.01 * LEG_REFIT_COST_RATIO * 1.2)
+    assert ft._refit_store["l_knee"][0] == 0.0
+    ft._observe(11, hull, bent, 0.01 * LEG_REFIT_COST_RATIO * 0.8)
+    assert ft._refit_store["l_knee"][0] == 1.5
+
+
 def test_the_hull_s_cameras_reach_the_tracker_by_name() -> None:
     # The arm twist starts draw the hull into the cameras that made it: push() names them
     # (the service: the hull header's ``cameras``), the rest of the rig is left out.

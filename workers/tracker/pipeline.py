@@ -41,6 +41,7 @@ from the initialised pose on the newest hull once the thread is done.
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import pickle
@@ -87,6 +88,9 @@ LEG_REFIT_JOINTS: tuple[str, ...] = ("l_knee", "r_knee")
 #: (radians) more than the deepest bend it saw: at 0.6-0.9 rad the splits' costs differ
 #: by about 1 % on the CMU clips, at 1.4-1.6 rad by 5 %.
 LEG_REFIT_STEP = 0.3
+#: A frame whose check cost exceeds this many times the median of the last 30 tracked
+#: frames' is not kept for the legs' refit (a failure can bend a knee the subject did not).
+LEG_REFIT_COST_RATIO = 1.5
 
 #: A shape refit that changes no segment length by this fraction is not taken up (a new
 #: model restarts the tracker's samplers for nothing).
@@ -365,6 +369,8 @@ class FrameTracker:
         #: The knee bend (radians) the next legs' refit waits for: ``leg_refit_bend``,
         #: then, after each refit that kept the legs, a deeper bend than it saw.
         self._leg_refit_needed = settings.leg_refit_bend
+        #: The check costs of the latest tracked frames (the legs' refit's frame guard).
+        self._recent_costs: collections.deque[float] = collections.deque(maxlen=30)
         #: How many shape refits ran (either mode).
         self.refit_attempts = 0
         #: What each finished refit came to, in order: "taken", "kept" or "failed".
@@ -454,7 +460,7 @@ class FrameTracker:
                 if result.lost and self.tracker.lost_run >= self.settings.reinit_after:
                     self._try_reinitialise(voxels)
                 elif not result.lost:
-                    self._observe(frame, voxels, result.params)
+                    self._observe(frame, voxels, result.params, result.cost)
         if result is None:
             # A dropped (or not yet initialised) frame keeps the last state, as lost ones do.
             params = self.tracker.current.copy() if self.tracker is not None else np.zeros(24)
@@ -519,14 +525,20 @@ class FrameTracker:
             result.frame)
         return TrackedFrame(result, stage_ms, t_ns, voxels, colours, dims, extra, initialising)
 
-    def _observe(self, frame: int, voxels: np.ndarray, params: np.ndarray) -> None:
+    def _observe(self, frame: int, voxels: np.ndarray, params: np.ndarray,
+                 cost: float = 0.0) -> None:
         """Keep the frames the shape refit needs; start it when they are there."""
         s = self.settings
         if self._refit_state != "waiting" or not self.refit_enabled:
             return
         self._tracked_since_init += 1
+        self._recent_costs.append(float(cost))
         joints, needed = ((s.refit_joints, s.refit_bend) if self.refit_mode == "full"
                           else (LEG_REFIT_JOINTS, self._leg_refit_needed))
+        if (self.refit_mode == "legs" and len(self._recent_costs) >= 5
+                and cost > LEG_REFIT_COST_RATIO * float(np.median(self._recent_costs))):
+            # A badly fitted frame's knee bend may be the failure's, not the subject's.
+            return
         kept: np.ndarray | None = None  # one copy when a frame is kept for several hinges
         for name in joints:
             bend = float(params[REFIT_JOINTS[name]])
