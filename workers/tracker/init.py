@@ -1120,10 +1120,11 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
 #: table's split, and the CMU subjects' legs are 7-8 % longer than that.
 LEG_SPLITS: tuple[float, ...] = (1.0, 0.96, 1.04, 1.08, 1.12)
 #: How much lower (a fraction) the best split's data cost must be than the current
-#: legs' to replace them. Measured over the two most bent knee frames, tracked poses,
-#: 4 cameras: the CMU subjects whose legs the initialisation got 7 % short prefer
-#: longer legs by 4.6-5.5 %; takes whose legs it got right prefer a change by at most
-#: 1.2 % (``walk_circle``: x0.92).
+#: legs' to replace them. Measured on tracked poses, 4 cameras: on frames with a knee bent
+#: 1.4-2.1 rad the CMU subjects whose legs the initialisation got 7-8 % short prefer
+#: longer legs by 4.3-6.9 %; takes whose legs it got right prefer a change by at most
+#: 1.2 % (``walk_circle``: x0.92); 2 % took splits on CMU 02_01 that cost it
+#: (docs/initialisation.md, 3e).
 LEG_SPLIT_MARGIN = 0.03
 
 
