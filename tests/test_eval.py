@@ -96,7 +96,8 @@ def test_track_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
         assert set(r["ms"]) == {"segment", "reconstruct", "texture", "track"}
         assert r["published_ns"] >= r["t_ns"] > 0
         assert r["iterations"] >= 0
-    capsys.readouterr()
+    # Six frames of 4 cameras: the legs' refit waits for a knee bend that never comes.
+    assert "legs' split refit: not run" in capsys.readouterr().out
     assert main(["eval", str(out / "poses.jsonl"), str(take / "truth.jsonl"), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["lost"] == 0
@@ -105,6 +106,19 @@ def test_track_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
     root = bvhio.readAsHierarchy(str(out / "poses.bvh"))
     assert len(root.layout()) >= 15
+
+
+def test_refit_summary_says_what_the_refits_came_to() -> None:
+    from service.commands.track import refit_summary
+    from workers.tracker.model import BodyModel
+
+    assert refit_summary([], None, None, None) == "shape refit: off"
+    assert refit_summary(["kept", "kept"], "legs", None, None) == (
+        "legs' split refit: 2 attempt(s), kept, kept")
+    model = BodyModel()
+    line = refit_summary(["kept", "taken"], "legs", 106, model)
+    assert line.startswith("legs' split refit: 2 attempt(s), kept, taken; taken up at frame 106")
+    assert f"thigh {model.dims.thigh:.3f}" in line and "the BVH uses these lengths" in line
 
 
 def test_track_cli_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -115,4 +115,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"tracked {tracked} frames, {lost} lost; tracking {median:.1f} ms per frame "
           f"(median); wrote {out / 'poses.jsonl'}"
           + (f" and {out / 'poses.bvh'}" if model is not None else ""))
+    print(refit_summary(pipeline.frames.refit_outcomes, pipeline.frames.refit_mode,
+                        pipeline.frames.refit_frame, model))
     return 0
+
+
+def refit_summary(outcomes: list[str], mode: str | None, frame: int | None,
+                  model: Any) -> str:
+    """One line on the shape refits of a ``track`` run (docs/initialisation.md, 3b and 3e)."""
+    what = "legs' split" if mode == "legs" else "shape"
+    if not outcomes:
+        return f"{what} refit: not run" if mode is not None else "shape refit: off"
+    line = f"{what} refit: {len(outcomes)} attempt(s), " + ", ".join(outcomes)
+    if frame is not None and model is not None:
+        d = model.dims
+        line += (f"; taken up at frame {frame} (thigh {d.thigh:.3f}, shank {d.shank:.3f}, "
+                 f"spine {d.spine:.3f}, upper arm {d.upper_arm:.3f} m); the BVH uses "
+                 "these lengths")
+    return line
