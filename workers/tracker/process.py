@@ -212,7 +212,11 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
             for msg in batch:
                 if msg.topic == "control":
                     if stream is not None:
+                        running = stream.refit_status == "running"
                         publish(stream.flush())
+                        if running and stream.refit_status == "abandoned":
+                            log("tracker", "shape refit abandoned: the stream ended before "
+                                           "it did")
                     sender.send("control", msg.header, must_arrive=True)
                     rt.heartbeat.beat("done")
                     continue
