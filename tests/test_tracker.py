@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,7 @@ from workers.tracker.tracker import (
     reach_with_extreme,
     smooth_trajectory,
     swivel_limb,
+    turn_heading,
     two_link_ik,
     unexplained_voxels,
 )
@@ -595,6 +597,34 @@ def test_swivel_keeps_the_end_joint_and_turns_the_middle_one_about_the_line(
         swivel_limb(model, collapsed, arm, float("nan"))
 
 
+def test_turn_heading_turns_the_body_and_keeps_the_legs(model: BodyModel) -> None:
+    start = sk.spread_arms_params((0.1, 0.2, 0.0))
+    start[sk.TORSO_R] = (0.15, -0.1, 0.9)          # a torso that is not upright
+    start[sk.L_HIP] = (0.5, 0.1, -0.3)
+    start[sk.R_HIP] = (0.2, -0.2, 0.4)
+    start[22:24] = (0.7, 0.3)
+    before = model.joint_array(start)
+    names = sk.ALL_JOINTS
+    for angle in (-0.5, 0.25, 1.0):
+        turned = turn_heading(start, angle)
+        after = model.joint_array(turned)
+        np.testing.assert_allclose(turned[:3], start[:3])                # the pelvis stays
+        # The torso turned about the world's vertical: the shoulder line with it.
+        line = [a[names.index("r_shoulder")] - a[names.index("l_shoulder")]
+                for a in (before, after)]
+        expected = sk.rot_z(angle) @ line[0]
+        np.testing.assert_allclose(line[1], expected, atol=1e-9)
+        # The thighs and shanks keep their world directions (the hips turned back).
+        for side in ("l", "r"):
+            for a, b in ((f"{side}_hip", f"{side}_knee"), (f"{side}_knee", f"{side}_ankle")):
+                d0 = before[names.index(b)] - before[names.index(a)]
+                d1 = after[names.index(b)] - after[names.index(a)]
+                np.testing.assert_allclose(d1, d0, atol=1e-9)
+        np.testing.assert_array_equal(turned[18:], start[18:])          # neck, hinges
+    with pytest.raises(ValueError, match="finite"):
+        turn_heading(start, float("inf"))
+
+
 def test_unexplained_voxels_against_brute_force() -> None:
     rng = np.random.default_rng(4)
     points = rng.uniform(-0.3, 0.3, (400, 3))
@@ -833,6 +863,42 @@ def test_arm_search_recovers_an_arm_in_the_wrong_basin(model: BodyModel) -> None
                 {"arm_search_swivels": ()}, {"arm_search_ratio": 0.0},
                 {"arm_search_cost_slack": 0.0}):
         with pytest.raises(ValueError, match="arm_search_every"):
+            TrackerSettings(**bad)
+
+
+def test_heading_search_turns_a_torso_left_behind(model: BodyModel) -> None:
+    # cc_006_10's 4-camera failure: the torso's heading 0.5 rad behind a turn, the hips'
+    # axial rotations making up for it so that the legs still lie on their voxels.
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0), 0.3)
+    truth[20:22] = 0.6
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    behind = turn_heading(truth, -0.5)
+    shoulders = [sk.ALL_JOINTS.index(n) for n in ("l_shoulder", "r_shoulder")]
+    true_joints = model.joint_array(truth)
+
+    def shoulder_error(params: np.ndarray) -> float:
+        return float(np.linalg.norm(model.joint_array(params)[shoulders]
+                                    - true_joints[shoulders], axis=1).max())
+
+    assert shoulder_error(behind) > 0.08
+    settings = TrackerSettings(heading_search_turns=(-0.5, -0.25, 0.25, 0.5))
+    tracker = Tracker(model, behind, settings, rng=np.random.default_rng(0))
+    turned, spent = tracker.search_heading(tracker.objective(voxels, VOXEL), voxels, VOXEL,
+                                           behind, _ring())
+    assert spent > 0 and tracker.headings_accepted == 1
+    assert shoulder_error(turned) < 0.03
+    # A body at the right heading is kept.
+    tracker = Tracker(model, truth, settings, rng=np.random.default_rng(0))
+    kept, _ = tracker.search_heading(tracker.objective(voxels, VOXEL), voxels, VOXEL, truth,
+                                     _ring())
+    assert tracker.headings_accepted == 0 and kept is truth
+    # The hip-twist trigger: straight hips, nothing tried.
+    quiet = Tracker(model, behind, replace(settings, heading_search_hip_twist=3.0),
+                    rng=np.random.default_rng(0))
+    assert quiet.search_heading(quiet.objective(voxels, VOXEL), voxels, VOXEL, behind,
+                                _ring())[1] == 0
+    for bad in ({"heading_search_turns": (4.0,)}, {"heading_search_refits": 0}):
+        with pytest.raises(ValueError, match="heading_search"):
             TrackerSettings(**bad)
 
 

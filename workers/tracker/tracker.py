@@ -347,6 +347,20 @@ class TrackerSettings:
         `turn` and threw an arm of CC cc_006_10 past 150 mm on two seeds, the
         silhouette proposals took CMU 131_03 past 150 mm on two (docs/tracker.md,
         "Session 7").
+    heading_search_turns : tuple of float
+        Radians the whole body is turned about the vertical through the pelvis, the legs
+        kept where they are (the hips turned back by as much), for heading starts tried on
+        every frame (hulls of at most ``silhouette_max_cameras`` cameras): the
+        ``heading_search_refits`` whose whole-body silhouettes mismatch least are refitted
+        (all parts) and one is taken on the silhouette margin and the arm search's cost
+        test. Empty: off. With 4 cameras a fast turn can leave the torso's heading behind,
+        a hip's axial rotation making up for it (docs/tracker.md, "Session 9").
+    heading_search_refits : int
+        How many of the heading starts are refitted.
+    heading_search_hip_twist : float
+        Radians: the heading starts are tried only on frames where a hip's axial rotation
+        (the twist component of its axis-angle) is larger than this (the signature of a
+        heading left behind); 0: on every frame.
     silhouette_margin : int
         Pixels (at the silhouette scale, summed over the cameras) by which a refit's
         mismatch must beat the fit's.
@@ -425,6 +439,9 @@ class TrackerSettings:
     arm_twist_cost_slack: float = 1.15
     silhouette_max_cameras: int = 5
     silhouette_margin: int = 20
+    heading_search_turns: tuple[float, ...] = ()
+    heading_search_refits: int = 2
+    heading_search_hip_twist: float = 0.0
     silhouette_width: int = 320
     silhouette_cameras: int = 4
     proposal_acceptance: str = "silhouette"
@@ -514,6 +531,11 @@ class TrackerSettings:
         if self.proposal_acceptance not in ("hull", "hull+silhouette", "silhouette"):
             raise ValueError(f"proposal_acceptance must be 'hull', 'hull+silhouette' or "
                              f"'silhouette', got {self.proposal_acceptance!r}")
+        if self.heading_search_refits < 1 or not all(
+                math.isfinite(t) and abs(t) <= math.pi for t in self.heading_search_turns):
+            raise ValueError(f"heading_search_refits must be >= 1 and heading_search_turns "
+                             f"within +-pi radians; got {self.heading_search_refits}, "
+                             f"{self.heading_search_turns}")
         if (not self.arm_twist_cost_slack >= 1.0 or self.silhouette_margin < 0
                 or self.silhouette_width < 1 or self.silhouette_cameras < 1
                 or self.silhouette_max_cameras < 0):
@@ -732,6 +754,24 @@ def _turn_limb(params: F64, limb: Limb, turn: F64) -> None:
     torso = sk.rotation_matrix(params[sk.TORSO_R])
     params[limb.ball] = sk.axis_angle(torso.T @ turn @ torso
                                       @ sk.rotation_matrix(params[limb.ball]))
+
+
+def turn_heading(params: Any, angle: float) -> F64:
+    """``params`` (24,) with the body turned by ``angle`` radians about the vertical
+    through the pelvis, the thighs keeping their world directions (the hips turned back).
+
+    Returns a new array; the pelvis stays where it is.
+    """
+    p = np.array(params, dtype=np.float64)
+    if p.shape != (24,) or not math.isfinite(angle):
+        raise ValueError(f"params must have shape (24,) and angle be finite, got {p.shape}, "
+                         f"{angle}")
+    torso = sk.rotation_matrix(p[sk.TORSO_R])
+    turned = sk.rot_z(angle) @ torso
+    p[sk.TORSO_R] = sk.axis_angle(turned)
+    for hip in (sk.L_HIP, sk.R_HIP):
+        p[hip] = sk.axis_angle(turned.T @ torso @ sk.rotation_matrix(p[hip]))
+    return p
 
 
 def farthest_points(points: Any, count: int, first: Any) -> F64:
@@ -1234,6 +1274,7 @@ class Tracker:
             self.all_parts_optimizer = SMD(s.smd, s.limits, final_step_scale(s))
         self._fit_models: dict[float, BodyModel] = {}
         self._splits: dict[tuple[int, str], FaceSplit] = {}
+        self._whole_split: dict[int, FaceSplit] = {}
         self._silhouette_models: dict[float, BodyModel] = {}
         self._frame_views: tuple[Any, float, tuple[SilhouetteView, ...]] | None = None
         self._normals: dict[int, F64] = {}
@@ -1265,6 +1306,8 @@ class Tracker:
         # Running level (metres) of each arm's check cost, the arm search's trigger.
         self._arm_level: dict[str, float] = {}
         self.searches_accepted = 0
+        #: Frames a heading start was taken on (``heading_search_turns``).
+        self.headings_accepted = 0
         # Frames tracked (not lost), the arm search's schedule.
         self._tracked_frames = 0
         # Size (voxels) of each proposed limb's largest unexplained cluster, last frame.
@@ -1397,6 +1440,9 @@ class Tracker:
             iterations += extra
         if s.arm_search_every and not self.lost_run and cameras is not None:
             params, extra = self.search_arms(objective, voxels, voxel_size, params, cameras)
+            iterations += extra
+        if s.heading_search_turns and not self.lost_run and cameras is not None:
+            params, extra = self.search_heading(objective, voxels, voxel_size, params, cameras)
             iterations += extra
         check = objective.evaluate(params, self._check_sampler.draw(self._check_rng, ALL_PARTS))
         if check.cost > s.lost_cost or check.coverage < s.lost_coverage:
@@ -1893,6 +1939,44 @@ class Tracker:
                 self.searches_accepted += 1
                 params = best
         return params, iterations
+
+    def search_heading(self, objective: Objective, voxels: Any, voxel_size: float,
+                       params: F64, cameras: Sequence[Camera]) -> tuple[F64, int]:
+        """Try the body turned about the vertical, the legs kept (``heading_search_turns``).
+
+        Returns the pose (a refitted start when one was taken) and the iterations spent.
+        """
+        s = self.settings
+        if s.heading_search_hip_twist > 0.0 and max(
+                abs(float(params[sk.L_HIP][2])),
+                abs(float(params[sk.R_HIP][2]))) <= s.heading_search_hip_twist:
+            return params, 0
+        ids = self._retry_sampler.draw(self._retry_rng, ALL_PARTS)
+        fit_cost = objective.evaluate(params, ids).cost
+        model = self.silhouette_model(voxel_size)
+        split = self._whole_split.get(id(model))
+        if split is None:
+            split = self._whole_split[id(model)] = FaceSplit.of(
+                model, np.ones(len(model.rest_vertices), dtype=bool))
+        drawn = PartSilhouette(self._views(voxels, voxel_size, cameras), model, params, split)
+        starts = [constrain(turn_heading(params, turn), s.limits)
+                  for turn in s.heading_search_turns]
+        counts = np.array([drawn.mismatch(start) for start in starts])
+        best, best_count = params, drawn.mismatch(params) - s.silhouette_margin
+        iterations = 0
+        for i in np.argsort(counts, kind="stable")[:s.heading_search_refits]:
+            res = self.all_parts_optimizer.minimise(objective, starts[int(i)], ALL_FREE,
+                                                    ALL_PARTS, self.sampler, self.rng,
+                                                    s.retry_iterations)
+            iterations += res.iterations
+            if objective.evaluate(res.params, ids).cost > s.arm_search_cost_slack * fit_cost:
+                continue
+            count = drawn.mismatch(res.params)
+            if count < best_count:
+                best, best_count = res.params, count
+        if best is not params:
+            self.headings_accepted += 1
+        return best, iterations
 
     def _views(self, voxels: Any, voxel_size: float,
                cameras: Sequence[Camera]) -> tuple[SilhouetteView, ...]:
