@@ -83,7 +83,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -1921,20 +1921,18 @@ class Tracker:
             # The frame's own array: the hull's projection is cached by its identity, and
             # the twist starts or proposals may have drawn it already.
             drawn = self._limb_silhouette(voxels, voxel_size, cameras, params, limb)
-            fit_count = drawn.mismatch(params)
-            counts = np.array([drawn.mismatch(start) for start in starts])
-            best, best_count = params, fit_count - s.silhouette_margin
-            for i in np.argsort(counts, kind="stable")[:s.arm_search_refits]:
-                res = self.optimizer.minimise(objective, starts[int(i)], limb.free,
-                                              limb.parts, self.sampler, self.rng,
-                                              s.retry_iterations)
-                iterations += res.iterations
-                if self.limb_cost(objective, res.params, limb) > (
-                        s.arm_search_cost_slack * fit_cost):
-                    continue
-                count = drawn.mismatch(res.params)
-                if count < best_count:
-                    best, best_count = res.params, count
+
+            def refit(start: F64, limb: Limb = limb) -> OptimiseResult:
+                return self.optimizer.minimise(objective, start, limb.free, limb.parts,
+                                               self.sampler, self.rng, s.retry_iterations)
+
+            def cost_of(pose: F64, limb: Limb = limb) -> float:
+                return self.limb_cost(objective, pose, limb)
+
+            best, spent = self._refit_screened(drawn, params, starts, s.arm_search_refits,
+                                               refit, cost_of,
+                                               s.arm_search_cost_slack * fit_cost)
+            iterations += spent
             if best is not params:
                 self.searches_accepted += 1
                 params = best
@@ -1961,21 +1959,36 @@ class Tracker:
         drawn = PartSilhouette(self._views(voxels, voxel_size, cameras), model, params, split)
         starts = [constrain(turn_heading(params, turn), s.limits)
                   for turn in s.heading_search_turns]
+        best, iterations = self._refit_screened(
+            drawn, params, starts, s.heading_search_refits,
+            lambda start: self.all_parts_optimizer.minimise(
+                objective, start, ALL_FREE, ALL_PARTS, self.sampler, self.rng,
+                s.retry_iterations),
+            lambda pose: objective.evaluate(pose, ids).cost, s.arm_search_cost_slack * fit_cost)
+        if best is not params:
+            self.headings_accepted += 1
+        return best, iterations
+
+    def _refit_screened(self, drawn: PartSilhouette, params: F64, starts: Sequence[F64],
+                        refits: int, refit: Callable[[F64], OptimiseResult],
+                        cost_of: Callable[[F64], float], cost_limit: float
+                        ) -> tuple[F64, int]:
+        """The ``refits`` starts whose silhouettes mismatch least, refitted; the one that
+        mismatches least, by ``silhouette_margin`` under ``params``' mismatch, at a cost no
+        higher than ``cost_limit``. Returns it (``params`` itself when none) and the
+        iterations spent."""
+        fit_count = drawn.mismatch(params)
         counts = np.array([drawn.mismatch(start) for start in starts])
-        best, best_count = params, drawn.mismatch(params) - s.silhouette_margin
+        best, best_count = params, fit_count - self.settings.silhouette_margin
         iterations = 0
-        for i in np.argsort(counts, kind="stable")[:s.heading_search_refits]:
-            res = self.all_parts_optimizer.minimise(objective, starts[int(i)], ALL_FREE,
-                                                    ALL_PARTS, self.sampler, self.rng,
-                                                    s.retry_iterations)
+        for i in np.argsort(counts, kind="stable")[:refits]:
+            res = refit(starts[int(i)])
             iterations += res.iterations
-            if objective.evaluate(res.params, ids).cost > s.arm_search_cost_slack * fit_cost:
+            if cost_of(res.params) > cost_limit:
                 continue
             count = drawn.mismatch(res.params)
             if count < best_count:
                 best, best_count = res.params, count
-        if best is not params:
-            self.headings_accepted += 1
         return best, iterations
 
     def _views(self, voxels: Any, voxel_size: float,
