@@ -40,7 +40,7 @@ def main() -> int:
                     help="voxels along the working volume's longest side")
     args = ap.parse_args()
     original_settings = pipeline.PipelineSettings
-    original_refit = pipeline.refit_body
+    original_refit = pipeline.REFITS["full"]
     events: list[str] = []
 
     def settings(**kw: Any) -> Any:
@@ -60,7 +60,7 @@ def main() -> int:
         return fit
 
     pipeline.PipelineSettings = settings  # type: ignore[assignment,misc]
-    pipeline.refit_body = refit  # type: ignore[assignment]
+    pipeline.REFITS["full"] = refit  # the dict FrameTracker looks the refit up in
     for name in args.takes:
         take = Path(name) if Path(name).exists() else CACHE / name
         events.clear()

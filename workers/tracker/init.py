@@ -1128,15 +1128,12 @@ LEG_SPLITS: tuple[float, ...] = (1.0, 0.96, 1.04, 1.08, 1.12)
 LEG_SPLIT_MARGIN = 0.03
 
 
-def _lift_for_legs(dims: sk.BodyDimensions, params: F64, factor: float) -> F64:
-    """``params`` with the pelvis raised as legs ``factor`` times longer raise it: by the
-    height change of the lower foot's leg (hip over ankle), metres."""
+def _leg_height(dims: sk.BodyDimensions, params: F64) -> float:
+    """Height (metres) of the lower foot's hip over its ankle: how far legs ``f`` times
+    longer raise the pelvis, times ``f - 1``."""
     joints = sk.forward_kinematics(params, dims).joints
     side = min(("l", "r"), key=lambda k: float(joints[f"{k}_ankle"][2]))
-    out = params.copy()
-    out[2] += (factor - 1.0) * max(float(joints[f"{side}_hip"][2] - joints[f"{side}_ankle"][2]),
-                                   0.0)
-    return out
+    return max(float(joints[f"{side}_hip"][2] - joints[f"{side}_ankle"][2]), 0.0)
 
 
 def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
@@ -1182,6 +1179,8 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
     if not 0.0 <= split_margin < 1.0:
         raise ValueError(f"split_margin must be in [0, 1), got {split_margin}")
     leg = dims.thigh + dims.shank
+    feasible = [constrain(check_params(p)) for p in poses]
+    heights = [_leg_height(dims, p) for p in feasible]
     base: FramesFit | None = None
     best: FramesFit | None = None
     for factor in splits:
@@ -1190,7 +1189,11 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
             continue
         start = replace(dims, thigh=dims.thigh * factor, shank=dims.shank * factor,
                         spine=spine)
-        lifted = [_lift_for_legs(dims, constrain(check_params(p)), factor) for p in poses]
+        lifted = []
+        for p, height in zip(feasible, heights, strict=True):
+            q = p.copy()
+            q[2] += (factor - 1.0) * height  # the feet stay on the floor
+            lifted.append(q)
         fit = fit_shape_frames(start, shape, lifted, hulls, voxel_size, iterations,
                                free_shape=False)
         fit = replace(fit, factors={"legs": float(factor)})
@@ -1203,6 +1206,12 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
         raise ValueError("no leg split is feasible for these dimensions")
     chosen = best if best is not None else base
     return replace(chosen, start_cost=base.start_cost)
+
+
+#: The several-frame refits by :class:`~workers.tracker.pipeline.FrameTracker`'s mode
+#: (``"full"``: every length and girth, ``"legs"``: the legs' split); each is called as
+#: ``REFITS[mode](dims, shape, poses, hulls, voxel_size)``.
+REFITS: dict[str, Callable[..., FramesFit]] = {"full": refit_body, "legs": refit_legs}
 
 
 def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
@@ -1273,6 +1282,7 @@ __all__ = [
     "FIT_RESOLUTION",
     "LEG_SPLITS",
     "LEG_SPLIT_MARGIN",
+    "REFITS",
     "START_HANDS",
     "START_LEGS",
     "START_TIE",

@@ -65,6 +65,7 @@ from workers.reconstruction import VoxelGrid as ReconstructionGrid
 from workers.segmentation import BackgroundModel, CollinearitySegmenter
 from workers.tracker.colour import ColourModel, ColourSettings
 from workers.tracker.init import (
+    REFITS,
     FramesFit,
     Initialisation,
     NoSpreadPose,
@@ -72,8 +73,6 @@ from workers.tracker.init import (
     initialise,
     measure_hull,
     refine,
-    refit_body,
-    refit_legs,
 )
 from workers.tracker.model import BodyModel
 from workers.tracker.objective import Objective
@@ -326,8 +325,6 @@ class FrameTracker:
                 self.refit_mode = "full"
             elif settings.leg_refit_bend > 0.0:
                 self.refit_mode = "legs"
-        #: Whether a shape refit may run (either mode).
-        self.refit_enabled = self.refit_mode is not None
         self.voxel_size = float(voxel_size)
         self.on_no_spread = on_no_spread
         self.background_init = background_init
@@ -387,6 +384,11 @@ class FrameTracker:
     def model(self) -> BodyModel | None:
         """The initialised subject model (None before initialisation)."""
         return self.initialisation.model if self.initialisation is not None else None
+
+    @property
+    def refit_enabled(self) -> bool:
+        """Whether a shape refit may run (either mode)."""
+        return self.refit_mode is not None
 
     @property
     def refit_status(self) -> str:
@@ -526,7 +528,7 @@ class FrameTracker:
         return TrackedFrame(result, stage_ms, t_ns, voxels, colours, dims, extra, initialising)
 
     def _observe(self, frame: int, voxels: np.ndarray, params: np.ndarray,
-                 cost: float = 0.0) -> None:
+                 cost: float) -> None:
         """Keep the frames the shape refit needs; start it when they are there."""
         s = self.settings
         if self._refit_state != "waiting" or not self.refit_enabled:
@@ -582,8 +584,9 @@ class FrameTracker:
             return
         output: tuple[FramesFit, BodyModel] | BaseException
         try:
-            refit = refit_legs if self.refit_mode == "legs" else refit_body
-            fit = refit(model.dims, model.shape, poses, hulls, self.voxel_size)
+            assert self.refit_mode is not None
+            fit = REFITS[self.refit_mode](model.dims, model.shape, poses, hulls,
+                                          self.voxel_size)
             output = (fit, model.with_shape(fit.dims, fit.shape))
         except Exception as exc:  # raised by _collect_refit, as the live path's
             output = exc

@@ -38,11 +38,10 @@ def main() -> int:
         os.nice(int(nice))
     except OSError:  # not permitted: run at the parent's priority
         pass
-    from workers.tracker.init import refit_body, refit_legs
+    from workers.tracker.init import REFITS
 
     try:
-        refit = refit_legs if mode == "legs" else refit_body
-        fit = refit(model.dims, model.shape, poses, hulls, voxel_size)
+        fit = REFITS[mode](model.dims, model.shape, poses, hulls, voxel_size)
         reply: tuple[str, object] = ("ok", (fit, model.with_shape(fit.dims, fit.shape)))
     except Exception as exc:  # reported to the parent, which raises it on its thread
         reply = ("error", f"{type(exc).__name__}: {exc}")

@@ -1274,7 +1274,6 @@ class Tracker:
             self.all_parts_optimizer = SMD(s.smd, s.limits, final_step_scale(s))
         self._fit_models: dict[float, BodyModel] = {}
         self._splits: dict[tuple[int, str], FaceSplit] = {}
-        self._whole_split: dict[int, FaceSplit] = {}
         self._silhouette_models: dict[float, BodyModel] = {}
         self._frame_views: tuple[Any, float, tuple[SilhouetteView, ...]] | None = None
         self._normals: dict[int, F64] = {}
@@ -1951,12 +1950,9 @@ class Tracker:
             return params, 0
         ids = self._retry_sampler.draw(self._retry_rng, ALL_PARTS)
         fit_cost = objective.evaluate(params, ids).cost
-        model = self.silhouette_model(voxel_size)
-        split = self._whole_split.get(id(model))
-        if split is None:
-            split = self._whole_split[id(model)] = FaceSplit.of(
-                model, np.ones(len(model.rest_vertices), dtype=bool))
-        drawn = PartSilhouette(self._views(voxels, voxel_size, cameras), model, params, split)
+        drawn = PartSilhouette(self._views(voxels, voxel_size, cameras),
+                               self.silhouette_model(voxel_size), params,
+                               self._face_split(None, voxel_size))
         starts = [constrain(turn_heading(params, turn), s.limits)
                   for turn in s.heading_search_turns]
         best, iterations = self._refit_screened(
@@ -2029,14 +2025,16 @@ class Tracker:
                 self.model.at_resolution(SILHOUETTE_RESOLUTION), offset)
         return drawn
 
-    def _face_split(self, limb: Limb, voxel_size: float) -> FaceSplit:
-        """The drawn surface's faces split by the limb's moving vertices (cached per model)."""
+    def _face_split(self, limb: Limb | None, voxel_size: float) -> FaceSplit:
+        """The drawn surface's faces split by the limb's moving vertices, or with every
+        vertex moving for ``limb`` None (the whole body; cached per model)."""
         model = self.silhouette_model(voxel_size)
-        key = (id(model), limb.name)
+        key = (id(model), limb.name if limb is not None else "")
         split = self._splits.get(key)
         if split is None:
-            split = self._splits[key] = FaceSplit.of(
-                model, vertices_moved_by(model, model.build_params, limb.free))
+            moving = (np.ones(len(model.rest_vertices), dtype=bool) if limb is None
+                      else vertices_moved_by(model, model.build_params, limb.free))
+            split = self._splits[key] = FaceSplit.of(model, moving)
         return split
 
     def _update_colour(self, limbs: OptimiseResult, torso: OptimiseResult,
