@@ -1864,14 +1864,8 @@ class Tracker:
 
         Parameters
         ----------
-        objective : Objective
-            The frame's objective.
-        voxels : ndarray, shape (M, 3)
-            The frame's surface voxel centres, world metres.
-        voxel_size : float
-            Metres.
-        params : ndarray, shape (24,)
-            The pose after the other stages.
+        objective, voxels, voxel_size, params
+            As in :meth:`propose_limbs` (``params``: the pose after the other stages).
         cameras : sequence of Camera
             The hull's cameras.
 
