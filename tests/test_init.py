@@ -13,6 +13,7 @@ from hulls import LIMB_INDEX, VOXEL, perfect_hull
 import workers.tracker.init as init_module
 from service import skeleton as sk
 from workers.tracker.init import (
+    ARM_PARTS,
     FIT_RESOLUTION,
     NoSpreadPose,
     _between_legs,
@@ -29,6 +30,7 @@ from workers.tracker.init import (
     initialise,
     largest_component,
     measure_hull,
+    parts_data_cost,
     refit_body,
     refit_legs,
 )
@@ -490,6 +492,7 @@ def test_several_frame_refit_moves_the_elbow_towards_the_truth() -> None:
     hulls = [perfect_hull(subject, p) for p in poses]
     fit = refit_body(table, shape, poses, hulls, VOXEL, start_iterations=3, iterations=4,
                      splits=(1.0, 1.2))
+    assert fit.factors["arm_split"] == 1.2
     assert fit.cost < fit.start_cost
     assert abs(fit.dims.upper_arm - dims.upper_arm) < 0.4 * abs(table.upper_arm - dims.upper_arm)
     # The elbows of the bent frames come closer to the truth than with the table body.
@@ -507,7 +510,54 @@ def test_several_frame_refit_moves_the_elbow_towards_the_truth() -> None:
     # A split must win by split_margin: with an unreachable margin the first one stays.
     kept = refit_body(table, shape, poses, hulls, VOXEL, start_iterations=3, iterations=4,
                       splits=(1.0, 1.2), split_margin=0.99)
+    assert kept.factors["arm_split"] == 1.0
     assert abs(kept.dims.upper_arm - table.upper_arm) < abs(kept.dims.upper_arm - dims.upper_arm)
+    with pytest.raises(ValueError, match="split_margin"):
+        refit_body(table, shape, poses, hulls, VOXEL, split_margin=1.0)
+    with pytest.raises(ValueError, match="no arm split is feasible"):
+        refit_body(table, shape, poses, hulls, VOXEL, splits=(3.0,))
+
+
+def test_several_frame_refit_shortens_long_upper_arms() -> None:
+    # Upper arms 12 % shorter than the table's (CC cc_006_10's subject: x0.86), elbows
+    # bent as in a dribble: the arms' own cost chooses x0.9 over the table's split.
+    table = dimensions_for_height(1.8)
+    reach = table.upper_arm + table.forearm + table.hand
+    upper = table.upper_arm * 0.88
+    rest = (reach - upper) / (table.forearm + table.hand)
+    dims = replace(table, upper_arm=upper, forearm=table.forearm * rest,
+                   hand=table.hand * rest)
+    subject = BodyModel(dims, resolution=FIT_RESOLUTION)
+    shape = BodyShape.for_dimensions(table)
+    poses = [_bent_elbows(dims, 1.6), _bent_elbows(dims, 2.1)]
+    hulls = [perfect_hull(subject, p) for p in poses]
+    fit = refit_body(table, shape, poses, hulls, VOXEL, start_iterations=3, iterations=3,
+                     splits=(1.0, 1.1, 0.9))
+    assert fit.factors["arm_split"] == 0.9
+    assert abs(fit.dims.upper_arm - dims.upper_arm) < 0.4 * abs(table.upper_arm - dims.upper_arm)
+
+
+def test_parts_data_cost_splits_the_data_cost_by_the_model_vertices() -> None:
+    table = dimensions_for_height(1.7)
+    shape = BodyShape.for_dimensions(table)
+    subject = BodyModel(replace(table, upper_arm=table.upper_arm * 1.1), resolution=FIT_RESOLUTION)
+    poses = [_bent_elbows(table, 1.2), _bent_elbows(table, 0.6)]
+    hulls = [perfect_hull(subject, p) for p in poses]
+    names = BodyModel(table, resolution=FIT_RESOLUTION).part_names
+    whole = fit_shape_frames(table, shape, poses, hulls, VOXEL, 0, free_shape=False).data_cost
+    assert parts_data_cost(table, shape, poses, hulls, VOXEL, names) == pytest.approx(whole)
+    # Every pair belongs to one model vertex: the parts' costs add up to the whole.
+    arms = parts_data_cost(table, shape, poses, hulls, VOXEL, ARM_PARTS)
+    rest = parts_data_cost(table, shape, poses, hulls, VOXEL,
+                           [n for n in names if n not in ARM_PARTS])
+    assert arms > 0.0 and rest > 0.0
+    assert arms + rest == pytest.approx(whole)
+    # The arms' cost alone is where the wrong elbow shows: the larger share of the error.
+    assert arms / whole > 0.5 * len(ARM_PARTS) / len(names)
+    with pytest.raises(ValueError, match="parts must name model parts"):
+        parts_data_cost(table, shape, poses, hulls, VOXEL, ["tail"])
+    with pytest.raises(ValueError, match="one pose per hull"):
+        parts_data_cost(table, shape, poses, hulls[:1], VOXEL, ARM_PARTS)
 
 
 def test_several_frame_refit_keeps_a_table_subject() -> None:

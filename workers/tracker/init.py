@@ -519,7 +519,8 @@ def _between_legs(points: F64, joints: dict[str, F64]) -> NDArray[np.bool_]:
 def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offset: float,
                 p: F64, theta: F64, with_jacobian: bool, anchor: _TipAnchor | None = None,
                 area_weighted: bool = False, hand_weight: float = 1.0,
-                crotch_margin: float | None = None, floor: tuple[float, float] | None = None
+                crotch_margin: float | None = None, floor: tuple[float, float] | None = None,
+                vertex_weight: F64 | None = None, shape_jacobian: bool = True
                 ) -> tuple[float, F64 | None, F64 | None]:
     """The symmetric hull cost of one frame (see :func:`fit_shape`), without the prior.
 
@@ -533,6 +534,10 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     more than that far outside its offset surface (possible ghost volume) by
     ``CROTCH_GHOST_WEIGHT``; None: no such rule. ``floor`` = (weight, height) adds
     the floor anchor (:func:`fit_shape`) and drops the pairs of the model's soles.
+    ``vertex_weight`` (one per vertex of ``lin.model``) scales every pair by its model
+    vertex's weight (0 and 1: the cost of some parts alone). ``shape_jacobian`` False
+    leaves the shape's columns of the Jacobian zero (a pose-only fit: each column costs
+    one more skinning of the mesh).
     """
     from scipy.spatial import cKDTree
 
@@ -593,6 +598,8 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
         wi[ghost] *= CROTCH_GHOST_WEIGHT
         wi[up] = 0.0
         w.append(wi)
+    if vertex_weight is not None:
+        w = [wi * vertex_weight[r] for wi, r in zip(w, rows, strict=True)]
     weights = np.concatenate(w)
     residual = np.concatenate([r_a, r_b])
     cost = float(np.sum(weights * np.einsum("ij,ij->i", residual, residual)))
@@ -628,7 +635,9 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     J[:, :, :sk.N_PARAMS] = jac_pose[vid]
     J_tip = np.empty((len(tip_ids), 3, n_all))
     J_tip[:, :, :sk.N_PARAMS] = jac_pose[tip_ids]
-    for k in range(len(lin.names)):
+    J[:, :, sk.N_PARAMS:] = 0.0
+    J_tip[:, :, sk.N_PARAMS:] = 0.0
+    for k in range(len(lin.names) if shape_jacobian else 0):
         t = theta.copy()
         t[k] += _EPS
         xk = lin.vertices(p, t)[0]
@@ -1005,7 +1014,7 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
         G = np.zeros(n_all) if with_jacobian else None
         for k in range(n_frames):
             c, A, g = _data_terms(lin, surface, clouds[k], trees[k], offset, params[k], theta,
-                                  with_jacobian)
+                                  with_jacobian, shape_jacobian=free_shape)
             cost += c / n_frames
             if H is None or G is None or A is None or g is None:
                 continue
@@ -1051,11 +1060,48 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
 #: wrist lies between the elbow and the finger tips (the CMU "hands", a BVH end
 #: site, are 3.8 cm long; measured, starts with short hands were not preferred).
 ARM_SPLITS: tuple[float, ...] = (1.0, 1.1, 1.2, 0.9)
-#: How much lower (a fraction) a split's data cost must be to replace the one before
-#: (:func:`refit_body`). With 4 cameras and elbows bent 0.3-0.45 rad the splits'
-#: costs lie within 0.3 % of each other (``walk_circle``: x1.2 won by 0.24 %, the
-#: true split is x1.0), so a smaller margin follows the hull's noise.
-ARM_SPLIT_MARGIN = 0.01
+#: How much lower (a fraction) a split's arms' data cost must be to replace the one
+#: before (:func:`refit_body`). Measured on the 8-camera benchmark takes: the subject's
+#: split (CC cc_006_10: x0.9, truth x0.86) gains 3.6 %, a wrong one at most 0.4 %
+#: (1 % took x1.2 on ``knee_bend`` when the splits were fitted with the shape free).
+ARM_SPLIT_MARGIN = 0.02
+
+
+#: The model parts whose data cost chooses :func:`refit_body`'s arm split.
+ARM_PARTS: tuple[str, ...] = tuple(f"{side}_{part}" for side in ("l", "r")
+                                   for part in ("upper_arm", "forearm", "hand"))
+
+
+def parts_data_cost(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
+                    hulls: Sequence[Any], voxel_size: float, parts: Sequence[str]) -> float:
+    """:func:`fit_shape_frames`' data cost of the pairs of some parts' vertices alone.
+
+    The frames' mean over ``poses`` (24,) and ``hulls`` (M_k, 3), world metres, of the
+    symmetric cost (square metres) counting only the pairs whose model vertex lies on
+    one of ``parts`` (:attr:`BodyModel.part_names`). A whole body's cost hides a few
+    per cent on the arms in the noise of the rest: where splits of the arms are compared,
+    their own cost shows the difference undiluted.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(poses) != len(hulls) or not poses:
+        raise ValueError(f"need one pose per hull and at least one, got {len(poses)} poses "
+                         f"and {len(hulls)} hulls")
+    lin = _LinearShape(dims, shape)
+    names = lin.model.part_names
+    unknown = [part for part in parts if part not in names]
+    if unknown or not parts:
+        raise ValueError(f"parts must name model parts {names}, got {list(parts)}")
+    weight = np.isin(lin.model.part_of_vertex,
+                     [names.index(part) for part in parts]).astype(np.float64)
+    surface = np.flatnonzero(lin.model.surface_mask)
+    theta = np.ones(len(lin.names))
+    total = 0.0
+    for pose, hull in zip(poses, hulls, strict=True):
+        cloud = np.asarray(hull, dtype=np.float64)
+        total += _data_terms(lin, surface, cloud, cKDTree(cloud), voxel_size / 2.0,
+                             check_params(pose), theta, False, vertex_weight=weight)[0]
+    return total / len(poses)
 
 
 def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
@@ -1063,55 +1109,81 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                iterations: int = 8, splits: Sequence[float] = ARM_SPLITS,
                reach_sd: float | None = 0.02,
                split_margin: float = ARM_SPLIT_MARGIN) -> FramesFit:
-    """:func:`fit_shape_frames` from several elbow positions; the lowest data cost wins.
+    """:func:`fit_shape_frames` from the elbow position the arms' hulls prefer.
 
-    Every start of :data:`ARM_SPLITS` (upper-arm factors on ``dims``, the forearm
-    and hand scaled to keep the shoulder-to-finger-tip reach) is fitted for
-    ``start_iterations`` steps; the one whose hulls fit best (the data cost: each
-    start's prior is centred on itself) continues for ``iterations`` more. Meant for
-    frames where the elbows bend: on straight arms the splits tie and the first,
-    ``dims`` itself, is kept (ties go to the earlier split).
+    Every split of :data:`ARM_SPLITS` (upper-arm factors on ``dims``, the forearm and
+    hand scaled to keep the shoulder-to-finger-tip reach) is posed on the frames with
+    the shape held (``start_iterations`` steps) and scored by the arms' own data cost
+    (:func:`parts_data_cost` over :data:`ARM_PARTS`); the best is fitted with every
+    length and girth free from the given poses, ``start_iterations`` steps and then
+    ``iterations`` more. Meant for frames where the elbows bend: on straight arms the
+    splits tie and the first, ``dims`` itself, is kept (ties go to the earlier split).
+
+    The arms' own cost, not the whole body's: the splits change the arms alone, and
+    the rest of the body's cost, re-posed with each split, only adds noise (measured
+    on tracked 8-camera takes: a split 12 % off the subject's gains 3.6 % on the arms
+    and 0.9 % on the whole body; the splits that are wrong gain at most 0.4 % on the
+    arms). Held, the shape cannot walk back from the split in the few steps that
+    compare them.
 
     Parameters
     ----------
     dims, shape, poses, hulls, voxel_size
         As in :func:`fit_shape_frames`.
     start_iterations, iterations : int
-        Levenberg-Marquardt steps per start, and for the winner.
+        Levenberg-Marquardt steps posing each split (and the winner's first free fit),
+        and the winner's second.
     splits : sequence of float
-        Upper-arm factors to start from.
+        Upper-arm factors to compare; the first should be 1 (the current arms).
     reach_sd : float, optional
         The reach prior of :func:`fit_shape_frames` (relative sd, around ``dims``' reach).
     split_margin : float
-        A later split replaces the best so far only when its data cost is lower by
-        this fraction.
+        A later split replaces the best so far only when its arms' data cost is lower
+        by this fraction.
 
     Returns
     -------
     FramesFit
-        The winner's fit (``start_cost``: the cost of ``dims`` and ``poses`` unchanged).
+        The winner's fit (``start_cost``: the cost of the first split, ``dims`` itself,
+        and ``poses`` unchanged; ``factors`` also holds ``"arm_split"``, the chosen
+        upper-arm factor).
+
+    Raises
+    ------
+    ValueError
+        When no split is feasible (the forearm and hand would halve) or ``split_margin``
+        is not in [0, 1).
     """
+    if not 0.0 <= split_margin < 1.0:
+        raise ValueError(f"split_margin must be in [0, 1), got {split_margin}")
     reach = dims.upper_arm + dims.forearm + dims.hand
-    best: FramesFit | None = None
-    base: FramesFit | None = None
+    best: tuple[float, float, sk.BodyDimensions] | None = None
+    start_cost: float | None = None
     for upper in splits:
         u = dims.upper_arm * upper
         rest = (reach - u) / (dims.forearm + dims.hand)
         if rest < 0.5:
             continue
         start = replace(dims, upper_arm=u, forearm=dims.forearm * rest, hand=dims.hand * rest)
-        fit = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
-                               reach_sd=reach_sd)
-        if base is None:
-            base = fit
-        # A margin: the fit is not exact, and a tie keeps the earlier split.
-        if best is None or fit.data_cost < best.data_cost * (1.0 - split_margin):
-            best = fit
-    if best is None or base is None:
+        posed = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
+                                 free_shape=False)
+        cost = parts_data_cost(start, shape, posed.poses, hulls, voxel_size, ARM_PARTS)
+        if start_cost is None:
+            start_cost = posed.start_cost
+        # A margin: the poses are not exact, and a tie keeps the earlier split.
+        if best is None or cost < best[0] * (1.0 - split_margin):
+            best = (cost, float(upper), start)
+    if best is None or start_cost is None:
         raise ValueError("no arm split is feasible for these dimensions")
-    final = fit_shape_frames(best.dims, best.shape, best.poses, hulls, voxel_size, iterations,
+    _, factor, start = best
+    # From the tracked poses, as a split judged by the whole body's cost was fitted
+    # before (the outcome for the table's split is the same as then).
+    fit = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
+                           reach_sd=reach_sd)
+    final = fit_shape_frames(fit.dims, fit.shape, fit.poses, hulls, voxel_size, iterations,
                              reach_sd=reach_sd)
-    return replace(final, start_cost=base.start_cost)
+    return replace(final, start_cost=start_cost,
+                   factors={**final.factors, "arm_split": factor})
 
 
 #: Leg lengths :func:`refit_legs` compares: factors on the thigh and the shank, the
@@ -1276,6 +1348,7 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
 
 __all__ = [
     "ANTHROPOMETRIC_RATIOS",
+    "ARM_PARTS",
     "ARM_SPLITS",
     "FIT_GIRTHS",
     "FIT_LENGTHS",
@@ -1299,6 +1372,7 @@ __all__ = [
     "initialise",
     "largest_component",
     "measure_hull",
+    "parts_data_cost",
     "refine",
     "refit_body",
     "refit_legs",
