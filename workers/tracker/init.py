@@ -1104,6 +1104,39 @@ def parts_data_cost(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[A
     return total / len(poses)
 
 
+def _choose_arm_split(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
+                      hulls: Sequence[Any], voxel_size: float, iterations: int,
+                      splits: Sequence[float], split_margin: float
+                      ) -> tuple[float, sk.BodyDimensions, FramesFit, float]:
+    """The arm split whose arms fit the hulls best, each split posed with the shape held.
+
+    Returns the chosen upper-arm factor, its dimensions, its posed fit and the data cost
+    of ``dims`` and ``poses`` unchanged (see :func:`refit_body`).
+    """
+    if not 0.0 <= split_margin < 1.0:
+        raise ValueError(f"split_margin must be in [0, 1), got {split_margin}")
+    reach = dims.upper_arm + dims.forearm + dims.hand
+    best: tuple[float, float, sk.BodyDimensions, FramesFit] | None = None
+    start_cost: float | None = None
+    for upper in splits:
+        u = dims.upper_arm * upper
+        rest = (reach - u) / (dims.forearm + dims.hand)
+        if rest < 0.5:
+            continue
+        start = replace(dims, upper_arm=u, forearm=dims.forearm * rest, hand=dims.hand * rest)
+        posed = fit_shape_frames(start, shape, poses, hulls, voxel_size, iterations,
+                                 free_shape=False)
+        cost = parts_data_cost(start, shape, posed.poses, hulls, voxel_size, ARM_PARTS)
+        if start_cost is None:
+            start_cost = posed.start_cost
+        # A margin: the poses are not exact, and a tie keeps the earlier split.
+        if best is None or cost < best[0] * (1.0 - split_margin):
+            best = (cost, float(upper), start, posed)
+    if best is None or start_cost is None:
+        raise ValueError("no arm split is feasible for these dimensions")
+    return best[1], best[2], best[3], start_cost
+
+
 def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                hulls: Sequence[Any], voxel_size: float, start_iterations: int = 4,
                iterations: int = 8, splits: Sequence[float] = ARM_SPLITS,
@@ -1154,28 +1187,8 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
         When no split is feasible (the forearm and hand would halve) or ``split_margin``
         is not in [0, 1).
     """
-    if not 0.0 <= split_margin < 1.0:
-        raise ValueError(f"split_margin must be in [0, 1), got {split_margin}")
-    reach = dims.upper_arm + dims.forearm + dims.hand
-    best: tuple[float, float, sk.BodyDimensions] | None = None
-    start_cost: float | None = None
-    for upper in splits:
-        u = dims.upper_arm * upper
-        rest = (reach - u) / (dims.forearm + dims.hand)
-        if rest < 0.5:
-            continue
-        start = replace(dims, upper_arm=u, forearm=dims.forearm * rest, hand=dims.hand * rest)
-        posed = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
-                                 free_shape=False)
-        cost = parts_data_cost(start, shape, posed.poses, hulls, voxel_size, ARM_PARTS)
-        if start_cost is None:
-            start_cost = posed.start_cost
-        # A margin: the poses are not exact, and a tie keeps the earlier split.
-        if best is None or cost < best[0] * (1.0 - split_margin):
-            best = (cost, float(upper), start)
-    if best is None or start_cost is None:
-        raise ValueError("no arm split is feasible for these dimensions")
-    _, factor, start = best
+    factor, start, _, start_cost = _choose_arm_split(dims, shape, poses, hulls, voxel_size,
+                                                     start_iterations, splits, split_margin)
     # From the tracked poses, as a split judged by the whole body's cost was fitted
     # before (the outcome for the table's split is the same as then).
     fit = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
