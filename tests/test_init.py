@@ -476,15 +476,21 @@ def _bent_elbows(dims: sk.BodyDimensions, bend: float) -> np.ndarray:
     return p
 
 
+def _split_arms(height: float, upper: float) -> tuple[sk.BodyDimensions, sk.BodyDimensions]:
+    """The table's lengths for ``height`` (m) and a subject's with the upper arm ``upper``
+    times the table's at the same reach (the forearm and hand scaled to make it up)."""
+    table = dimensions_for_height(height)
+    reach = table.upper_arm + table.forearm + table.hand
+    rest = (reach - upper * table.upper_arm) / (table.forearm + table.hand)
+    return table, replace(table, upper_arm=upper * table.upper_arm,
+                          forearm=table.forearm * rest, hand=table.hand * rest)
+
+
 def test_several_frame_refit_moves_the_elbow_towards_the_truth() -> None:
     # A subject whose upper arms are 20 % longer than the table's at the same reach
     # (forearm and hand shorter): the spread pose cannot show it, bent elbows can.
-    table = dimensions_for_height(1.6)
+    table, dims = _split_arms(1.6, 1.2)
     reach = table.upper_arm + table.forearm + table.hand
-    upper = table.upper_arm * 1.2
-    rest = (reach - upper) / (table.forearm + table.hand)
-    dims = replace(table, upper_arm=upper, forearm=table.forearm * rest,
-                   hand=table.hand * rest)
     subject = BodyModel(dims, resolution=FIT_RESOLUTION)
     shape = BodyShape.for_dimensions(table)
     poses = [sk.spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims),
@@ -521,12 +527,7 @@ def test_several_frame_refit_moves_the_elbow_towards_the_truth() -> None:
 def test_several_frame_refit_shortens_long_upper_arms() -> None:
     # Upper arms 12 % shorter than the table's (CC cc_006_10's subject: x0.86), elbows
     # bent as in a dribble: the arms' own cost chooses x0.9 over the table's split.
-    table = dimensions_for_height(1.8)
-    reach = table.upper_arm + table.forearm + table.hand
-    upper = table.upper_arm * 0.88
-    rest = (reach - upper) / (table.forearm + table.hand)
-    dims = replace(table, upper_arm=upper, forearm=table.forearm * rest,
-                   hand=table.hand * rest)
+    table, dims = _split_arms(1.8, 0.88)
     subject = BodyModel(dims, resolution=FIT_RESOLUTION)
     shape = BodyShape.for_dimensions(table)
     poses = [_bent_elbows(dims, 1.6), _bent_elbows(dims, 2.1)]
