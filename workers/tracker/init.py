@@ -364,16 +364,19 @@ class _LinearShape:
     ``local(theta) = local_0 + sum_k (theta_k - 1) dlocal_k``, the ``dlocal_k``
     by finite differences of the generated mesh (one coarse build per factor);
     the skeleton's lengths are exact. So a shape change costs one skinning, not
-    a mesh build.
+    a mesh build. ``shaped`` False skips those builds (``dlocal`` zero: only the
+    skeleton follows the factors), for what only poses the model as it is
+    (``theta`` 1: the same vertices).
     """
 
-    def __init__(self, dims: sk.BodyDimensions, shape: BodyShape, eps: float = 0.05) -> None:
+    def __init__(self, dims: sk.BodyDimensions, shape: BodyShape, eps: float = 0.05,
+                 shaped: bool = True) -> None:
         self.names = (*FIT_LENGTHS, *FIT_GIRTHS)
         self.base_dims, self.base_shape = dims, shape
         self.model = BodyModel(dims, shape, FIT_RESOLUTION)
         self.local0 = self.model.local_coordinates
-        self.dlocal = np.empty((len(self.names), *self.local0.shape))
-        for k in range(len(self.names)):
+        self.dlocal = np.zeros((len(self.names), *self.local0.shape))
+        for k in range(len(self.names) if shaped else 0):
             theta = np.ones(len(self.names))
             theta[k] += eps
             d, sh = self.shape_of(theta)
@@ -985,7 +988,7 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
     # Feasible starts: a step is projected onto the limits, so an infeasible start
     # would make every step's cost jump.
     ps = [constrain(check_params(p)) for p in poses]
-    lin = _LinearShape(dims, shape)
+    lin = _LinearShape(dims, shape, shaped=free_shape)
     surface = np.flatnonzero(lin.model.surface_mask)
     trees = [cKDTree(c) for c in clouds]
     offset = voxel_size / 2.0 if outside_offset is None else outside_offset
@@ -1087,7 +1090,7 @@ def parts_data_cost(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[A
     if len(poses) != len(hulls) or not poses:
         raise ValueError(f"need one pose per hull and at least one, got {len(poses)} poses "
                          f"and {len(hulls)} hulls")
-    lin = _LinearShape(dims, shape)
+    lin = _LinearShape(dims, shape, shaped=False)
     names = lin.model.part_names
     unknown = [part for part in parts if part not in names]
     if unknown or not parts:
