@@ -1110,16 +1110,16 @@ def parts_data_cost(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[A
 def _choose_arm_split(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                       hulls: Sequence[Any], voxel_size: float, iterations: int,
                       splits: Sequence[float], split_margin: float
-                      ) -> tuple[float, sk.BodyDimensions, FramesFit, float]:
+                      ) -> tuple[float, sk.BodyDimensions, float]:
     """The arm split whose arms fit the hulls best, each split posed with the shape held.
 
-    Returns the chosen upper-arm factor, its dimensions, its posed fit and the data cost
-    of ``dims`` and ``poses`` unchanged (see :func:`refit_body`).
+    Returns the chosen upper-arm factor, its dimensions and the data cost of ``dims`` and
+    ``poses`` unchanged (see :func:`refit_body`).
     """
     if not 0.0 <= split_margin < 1.0:
         raise ValueError(f"split_margin must be in [0, 1), got {split_margin}")
     reach = dims.upper_arm + dims.forearm + dims.hand
-    best: tuple[float, float, sk.BodyDimensions, FramesFit] | None = None
+    best: tuple[float, float, sk.BodyDimensions] | None = None
     start_cost: float | None = None
     for upper in splits:
         u = dims.upper_arm * upper
@@ -1134,10 +1134,10 @@ def _choose_arm_split(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence
             start_cost = posed.start_cost
         # A margin: the poses are not exact, and a tie keeps the earlier split.
         if best is None or cost < best[0] * (1.0 - split_margin):
-            best = (cost, float(upper), start, posed)
+            best = (cost, float(upper), start)
     if best is None or start_cost is None:
         raise ValueError("no arm split is feasible for these dimensions")
-    return best[1], best[2], best[3], start_cost
+    return best[1], best[2], start_cost
 
 
 def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
@@ -1190,10 +1190,11 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
         When no split is feasible (the forearm and hand would halve) or ``split_margin``
         is not in [0, 1).
     """
-    factor, start, _, start_cost = _choose_arm_split(dims, shape, poses, hulls, voxel_size,
-                                                     start_iterations, splits, split_margin)
-    # From the tracked poses, as a split judged by the whole body's cost was fitted
-    # before (the outcome for the table's split is the same as then).
+    factor, start, start_cost = _choose_arm_split(dims, shape, poses, hulls, voxel_size,
+                                                  start_iterations, splits, split_margin)
+    # From the tracked poses, not the held-shape ones: where the table's split wins, the
+    # lengths come out as the whole body's criterion gave them (a refit that moves them
+    # by millimetres changes every later frame; docs/initialisation.md, 3f).
     fit = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
                            reach_sd=reach_sd)
     final = fit_shape_frames(fit.dims, fit.shape, fit.poses, hulls, voxel_size, iterations,
