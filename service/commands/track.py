@@ -123,7 +123,9 @@ def run(args: argparse.Namespace) -> int:
 def refit_summary(outcomes: list[str], mode: str | None, frame: int | None,
                   model: Any) -> str:
     """One line on the shape refits of a ``track`` run (docs/initialisation.md, 3b and 3e)."""
-    what = "legs' split" if mode == "legs" else "shape"
+    from workers.tracker.pipeline import REFIT_NAMES
+
+    what = REFIT_NAMES.get(mode or "", "shape")
     if not outcomes:
         return f"{what} refit: not run" if mode is not None else "shape refit: off"
     line = f"{what} refit: {len(outcomes)} attempt(s), " + ", ".join(outcomes)

@@ -90,6 +90,8 @@ LEG_REFIT_STEP = 0.3
 #: A frame whose check cost exceeds this many times the median of the last 30 tracked
 #: frames' is not kept for the legs' refit (a failure can bend a knee the subject did not).
 LEG_REFIT_COST_RATIO = 1.5
+#: What each ``FrameTracker.refit_mode`` refits, in words (for logs and summaries).
+REFIT_NAMES: dict[str, str] = {"full": "shape", "legs": "legs' split"}
 
 #: A shape refit that changes no segment length by this fraction is not taken up (a new
 #: model restarts the tracker's samplers for nothing).

@@ -49,7 +49,7 @@ from service.calibration import Rig
 from service.config import ServiceConfig, service_rig
 from service.lifecycle import WorkerRuntime, log
 from service.transport import Sender, receive_batch
-from workers.tracker.pipeline import FrameTracker, PipelineSettings, TrackedFrame
+from workers.tracker.pipeline import REFIT_NAMES, FrameTracker, PipelineSettings, TrackedFrame
 from workers.tracker.tracker import Tracker
 
 #: Niceness added to the background initialisation thread (live). A positive value lets the
@@ -101,7 +101,7 @@ def log_refit(stream: FrameTracker) -> None:
     """Say when a shape refit starts, and what it came to (on the log, once each)."""
     if stream.refit_status == "running":
         if stream.background_init:
-            what = "legs' split" if stream.refit_mode == "legs" else "shape"
+            what = REFIT_NAMES.get(stream.refit_mode or "", "shape")
             log("tracker", f"{what} refit started over the most bent frames (in a child "
                            "process)")
         return
