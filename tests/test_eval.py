@@ -108,6 +108,29 @@ def test_track_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert len(root.layout()) >= 15
 
 
+@pytest.mark.slow
+def test_track_cli_two_passes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Six frames of 4 cameras: no knee bends, so the first pass learns nothing and the
+    # second repeats it to the last digit (the same seed, the same draws).
+    take = tmp_path / "take"
+    assert main(["synth", str(take), "--motion", "da_vinci", "--frames", "6", "--cameras", "4",
+                 "--size", "240x180", "--seed", "2"]) == 0
+    capsys.readouterr()
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["track", str(take), "--out", str(one), "--resolution", "96"]) == 0
+    assert "pass 1:" not in capsys.readouterr().out
+    assert main(["track", str(take), "--out", str(two), "--resolution", "96",
+                 "--passes", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "pass 1: legs' split refit: not run; pass 2 repeats it" in printed
+    first, second = read_poses(one / "poses.jsonl"), read_poses(two / "poses.jsonl")
+    assert [r["params"] for r in first] == [r["params"] for r in second]
+    assert (two / "poses.bvh").read_text() == (one / "poses.bvh").read_text()
+    with pytest.raises(SystemExit) as exc:
+        main(["track", str(take), "--out", str(two), "--passes", "3"])
+    assert exc.value.code == 2
+
+
 def test_refit_summary_says_what_the_refits_came_to() -> None:
     from service.commands.track import refit_summary
     from workers.tracker.model import BodyModel

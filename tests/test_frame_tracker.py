@@ -310,6 +310,8 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     assert legs.refit_attempts == 1 and legs.refit is None and legs.model is not None
     assert legs.refit_status == "waiting" and legs._leg_refit_needed > 1.0
     assert legs.model.dims == four.model.dims
+    # Nothing for a second pass: the legs were kept, the dense rig's full refit is not one.
+    assert ft.learnt_body is None and legs.learnt_body is None and four.learnt_body is None
     with pytest.raises(ValueError, match="refit_joints"):
         PipelineSettings(refit_joints=("l_wrist",))
     with pytest.raises(ValueError, match="refit_joints"):
@@ -322,6 +324,29 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
         PipelineSettings(leg_refit_bend=-0.1)
     with pytest.raises(ValueError, match="n_cameras"):
         FrameTracker(settings, 0.02, n_cameras=0)
+
+
+def test_a_known_body_is_tracked_without_refits() -> None:
+    # The second pass of `hulltrack track --passes 2`: the first pass's body, legs' split
+    # and all, is posed at the spread-arms frame and kept; no refit runs on any rig.
+    from service.skeleton import spread_arms_params
+    from workers.tracker.model import BodyModel
+
+    settings = PipelineSettings(refit_after=4, tracker=TrackerSettings(smoothing_width=1))
+    body = BodyModel(replace(BodyModel().dims, thigh=0.47, shank=0.45, spine=0.52))
+    for n_cameras in (4, 8):
+        ft = FrameTracker(settings, 0.02, n_cameras=n_cameras, body=body)
+        assert ft.refit_mode is None and ft.refit_status == "off"
+        hull = _hull(spread_arms_params((0.1, 0.2, 0.0)))
+        ft.push(0, 0, hull)
+        assert ft.model is body and ft.tracker is not None and ft.tracker.model is body
+        assert ft.learnt_body is None
+    # A first pass whose legs' refit was taken up hands its model on.
+    legs = FrameTracker(settings, 0.02, n_cameras=4)
+    legs.push(0, 0, _hull(spread_arms_params((0.1, 0.2, 0.0))))
+    assert legs.refit_mode == "legs" and legs.learnt_body is None
+    legs.refit_frame = 40
+    assert legs.learnt_body is legs.model and legs.model is not None
 
 
 def test_the_legs_refit_keeps_no_frame_of_a_failed_fit() -> None:

@@ -80,6 +80,25 @@ def test_initialisation_recovers_position_heading_height(height: float, heading:
         assert err.max() < 0.04
 
 
+def test_a_known_body_is_posed_and_kept() -> None:
+    # A second pass's initialisation (`hulltrack track --passes 2`): the body a first pass
+    # learnt, here legs 8 % longer than the table's, is posed on the spread-arms hull (the
+    # pelvis raised by the legs' difference first) and returned unchanged.
+    table = dimensions_for_height(1.70)
+    leg = table.thigh + table.shank
+    dims = replace(table, thigh=table.thigh * 1.08, shank=table.shank * 1.08,
+                   spine=table.spine - 0.08 * leg)
+    body = BodyModel(dims)
+    truth = sk.spread_arms_params((0.3, -0.2, 0.0), 1.1, dims=dims)
+    hull = perfect_hull(body, truth)
+    ini = initialise(hull, VOXEL, np.random.default_rng(0), body=body)
+    assert ini.model is body and ini.cost > 0.0
+    err = limb_error(body, ini.params, body, truth)
+    # Measured 7 mm mean, 8 max; the shape fit from the table on the same hull: 13 and 27.
+    assert err.mean() < 0.01 and err.max() < 0.015
+    assert abs(ini.measurements.height - dims.height) < 0.04
+
+
 def test_no_spread_pose_is_reported(model: BodyModel) -> None:
     rest = sk.rest_params()
     with pytest.raises(NoSpreadPose, match="arm span"):

@@ -6,6 +6,12 @@ spread-arms pose and tracks it (paper sections 2-4). Writes
 ``DIR/poses.jsonl`` (one flushed line per frame, DESIGN section 3.3, with
 per-stage milliseconds; frames before the initialisation and lost frames
 carry ``"lost": true``) and, at the end, ``DIR/poses.bvh``.
+
+With ``--passes 2`` the take is tracked twice. The first pass writes nothing;
+where it changed the legs' split (sparse rigs, once a knee bent a radian:
+before that the pelvis sits centimetres low) the second tracks every frame
+with the learnt body from the start, else it repeats the first. Twice the
+time; what it gains is measured in docs/tracker.md ("Two passes").
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ def register(subparsers: Any) -> None:
                         help="width of the output's moving average (odd; 1: off; default 5)")
     parser.add_argument("--limits", choices=("anatomical", "athletic"), default="anatomical",
                         help="joint limits: clinical ranges (default) or athletic (dance, sport)")
+    parser.add_argument("--passes", type=int, choices=(1, 2), default=1,
+                        help="2: track once to learn the legs' split, then again with it (1)")
     parser.add_argument("--rrd", metavar="FILE", default=None,
                         help="also record the hull, skeleton and cost to a Rerun .rrd file")
     parser.set_defaults(func=run)
@@ -56,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     from service.take import Take
     from workers.tracker.init import NoSpreadPose
     from workers.tracker.limits import limits_preset
-    from workers.tracker.pipeline import PipelineSettings, TakePipeline
+    from workers.tracker.pipeline import PipelineSettings, TakePipeline, learn_body
     from workers.tracker.tracker import TrackerSettings
 
     if args.smooth < 1 or args.smooth % 2 == 0:
@@ -72,7 +80,19 @@ def run(args: argparse.Namespace) -> int:
         resolution=args.resolution, colour=not args.no_color, seed=args.seed,
         tracker=TrackerSettings(optimizer=args.optimizer, sampling=args.sampling,
                                 smoothing_width=args.smooth, limits=limits_preset(args.limits)))
-    pipeline = TakePipeline(take, settings)
+    body = None
+    if args.passes == 2:
+        try:
+            with Progress(stop - start, "pass 1 (shape)") as first_progress:
+                first = learn_body(take, settings, start, stop,
+                                   on_frame=lambda _: first_progress.update())
+        except NoSpreadPose as exc:
+            raise InputError(take.path, str(exc)) from None
+        body = first.learnt_body
+        print("pass 1: " + refit_summary(first.frames.refit_outcomes, first.frames.refit_mode,
+                                         first.frames.refit_frame, first.model)
+              + ("" if body is not None else "; pass 2 repeats it"))
+    pipeline = TakePipeline(take, settings, body=body)
     logger = None
     if args.rrd:
         from service.rerun_adapter import RerunLogger
@@ -115,8 +135,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"tracked {tracked} frames, {lost} lost; tracking {median:.1f} ms per frame "
           f"(median); wrote {out / 'poses.jsonl'}"
           + (f" and {out / 'poses.bvh'}" if model is not None else ""))
-    print(refit_summary(pipeline.frames.refit_outcomes, pipeline.frames.refit_mode,
-                        pipeline.frames.refit_frame, model))
+    if body is None:
+        print(refit_summary(pipeline.frames.refit_outcomes, pipeline.frames.refit_mode,
+                            pipeline.frames.refit_frame, model))
+    else:
+        d = body.dims
+        print(f"pass 2: tracked with the first pass's body (thigh {d.thigh:.3f}, shank "
+              f"{d.shank:.3f}, spine {d.spine:.3f}, upper arm {d.upper_arm:.3f} m) from the "
+              "start; the BVH uses these lengths")
     return 0
 
 

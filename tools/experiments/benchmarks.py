@@ -16,6 +16,9 @@ Usage::
 
     NUMBA_NUM_THREADS=1 python tools/experiments/benchmarks.py [--frames 120] [--cameras 4,8]
         [--motions turn,kick,...] [--bvh 02_01,05_06] [--seeds 1] [--set '{"hull_proposals": true}']
+        [--passes 2]
+
+``--passes 2`` scores the second of two passes (``hulltrack track --passes 2``).
 
 The last column counts the seeds whose worst joint error exceeds 150 mm (issue 4's bound).
 """
@@ -46,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bvh", default="02_01,131_03,cc_006_10,01_01,05_06")
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--set", default="{}", help="TrackerSettings overrides, JSON")
+    parser.add_argument("--passes", type=int, choices=(1, 2), default=1,
+                        help="2: the second of two passes (the legs' split learnt)")
     args = parser.parse_args(argv)
     overrides = json.loads(args.set)
     jobs: list[tuple[str, int, tuple[str, ...]]] = []
@@ -62,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 print(f"(skipping {clip}: {path} not found)")
     print(f"320x240, {args.frames} frames per motion ({args.bvh_frames} per clip), "
-          f"{args.seeds} seed(s), settings: defaults {args.set}\n")
+          f"{args.seeds} seed(s), settings: defaults {args.set}, {args.passes} pass(es)\n")
     print("| take | cameras | mean (mm) | median (mm) | p95 (mm) | max (mm) | lost frames "
           "| track ms (median) | seeds > 150 mm |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -70,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         tag = name.replace(" ", "_")
         take = synth(f"bench_{tag}_{n}cam_{synth_args[-1]}", *synth_args, "--cameras", str(n),
                      "--size", "320x240")
-        rows = [run_take(take, seed=seed, **overrides).summary() for seed in range(args.seeds)]
+        rows = [run_take(take, seed=seed, passes=args.passes, **overrides).summary()
+                for seed in range(args.seeds)]
         s = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         # The issue's bound is on any frame: the worst seed's maximum, not the mean of them.
         s["max"] = float(np.max([r["max"] for r in rows]))

@@ -60,17 +60,19 @@ class RunResult:
 
 def run_take(take_path: Path, colour: bool = True, seed: int = 0, refine_shape: bool = True,
              colour_settings: dict[str, Any] | None = None,
-             pipeline_settings: dict[str, Any] | None = None, **tracker: Any) -> RunResult:
+             pipeline_settings: dict[str, Any] | None = None, passes: int = 1,
+             **tracker: Any) -> RunResult:
     """Run the one-process pipeline on a take with tracker overrides; score against its truth.
 
     ``pipeline_settings``: further :class:`~workers.tracker.pipeline.PipelineSettings` fields.
+    ``passes`` 2: score the second of two passes (``hulltrack track --passes 2``).
     """
     import json
 
     from service import skeleton as sk
     from service.take import Take
     from workers.tracker.colour import ColourSettings
-    from workers.tracker.pipeline import PipelineSettings, TakePipeline
+    from workers.tracker.pipeline import PipelineSettings, TakePipeline, learn_body
     from workers.tracker.tracker import TrackerSettings
 
     take = Take.open(take_path)
@@ -78,7 +80,8 @@ def run_take(take_path: Path, colour: bool = True, seed: int = 0, refine_shape: 
                                 tracker=TrackerSettings(**tracker),
                                 colour_settings=ColourSettings(**(colour_settings or {})),
                                 **(pipeline_settings or {}))
-    pipeline = TakePipeline(take, settings)
+    body = learn_body(take, settings).learnt_body if passes == 2 else None
+    pipeline = TakePipeline(take, settings, body=body)
     truth = {}
     with open(take_path / "truth.jsonl") as f:
         for line in f:

@@ -1303,9 +1303,31 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
 REFITS: dict[str, Callable[..., FramesFit]] = {"full": refit_body, "legs": refit_legs}
 
 
+def _pose_body(body: BodyModel, table: sk.BodyDimensions, candidates: list[F64], voxels: Any,
+               voxel_size: float) -> F64:
+    """The lowest-cost pose (24,) of a known body on a hull, from table-body poses."""
+    best: FramesFit | None = None
+    rise = ((body.dims.thigh + body.dims.shank + body.dims.ankle_height)
+            - (table.thigh + table.shank + table.ankle_height))
+    for p in candidates:
+        lifted = p.copy()
+        lifted[2] += rise * math.cos(float(np.linalg.norm(p[sk.L_HIP])))  # feet on the floor
+        fit = fit_shape_frames(body.dims, body.shape, [lifted], [voxels], voxel_size,
+                               BODY_POSE_ITERATIONS, free_shape=False)
+        if best is None or fit.cost < best.cost:
+            best = fit
+    assert best is not None
+    return best.poses[0]
+
+
+#: Levenberg-Marquardt steps :func:`initialise` poses a given body with.
+BODY_POSE_ITERATIONS = 15
+
+
 def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
                refine_rounds: int = 3, max_distance: float = 0.15,
-               shape: bool = True, final_smd: bool = False) -> Initialisation:
+               shape: bool = True, final_smd: bool = False,
+               body: BodyModel | None = None) -> Initialisation:
     """Measure the hull, fit the body's shape and first pose, build the model.
 
     Parameters
@@ -1325,6 +1347,12 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
     final_smd : bool
         After the shape fit, one more SMD round on the full mesh (measured to
         make the 8-camera initialisation worse, 10 -> 16 mm, so off).
+    body : BodyModel, optional
+        A subject whose shape is known (e.g. learnt by an earlier pass over the same
+        take): only its pose is fitted (:func:`fit_shape_frames` with the shape held,
+        :data:`BODY_POSE_ITERATIONS` steps from each heading candidate, the pelvis first
+        raised by the legs' difference to the table's) and it is returned as the model;
+        ``shape`` is then not used.
 
     Raises
     ------
@@ -1337,6 +1365,11 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
     if m.heading_ambiguous:
         flipped = replace(m, heading=m.heading + math.pi, hands=m.hands[::-1], feet=m.feet[::-1])
         candidates.append(initial_pose(flipped)[1])
+    if body is not None:
+        params = _pose_body(body, dims, candidates, voxels, voxel_size)
+        objective = Objective(body, voxels, voxel_size, max_distance)
+        check = StochasticSampler(body).draw(np.random.default_rng(0), TORSO_PARTS + LIMB_PARTS)
+        return Initialisation(body, params, objective.cost(params, check), m)
     if shape:
         # The world's floor where the hull stands on it (DESIGN: z = 0); a hull whose
         # lowest voxels lie elsewhere (a volume not on the floor) gets no anchor.
@@ -1367,6 +1400,7 @@ __all__ = [
     "ANTHROPOMETRIC_RATIOS",
     "ARM_PARTS",
     "ARM_SPLITS",
+    "BODY_POSE_ITERATIONS",
     "FIT_GIRTHS",
     "FIT_LENGTHS",
     "FIT_RESOLUTION",

@@ -288,6 +288,10 @@ class FrameTracker:
         judge their refits by the hull's projection into the cameras that made the hull
         (:mod:`workers.tracker.silhouette`); without them the twist starts are not tried
         and the proposals are judged in 3-D.
+    body : BodyModel, optional
+        A subject whose shape is known (e.g. learnt by a first pass over the same take,
+        :func:`learn_body`): the initialisation only poses it
+        (:func:`workers.tracker.init.initialise` with ``body``) and no shape refit runs.
 
     Notes
     -----
@@ -310,8 +314,10 @@ class FrameTracker:
                  background_init: bool = False,
                  on_init_thread: Callable[[], None] | None = None,
                  n_cameras: int | None = None,
-                 cameras: Mapping[str, Camera] | None = None) -> None:
+                 cameras: Mapping[str, Camera] | None = None,
+                 body: BodyModel | None = None) -> None:
         self.settings = settings
+        self.body = body
         self.cameras = dict(cameras) if cameras is not None else None
         if n_cameras is None and self.cameras is not None:
             n_cameras = len(self.cameras)
@@ -322,7 +328,7 @@ class FrameTracker:
         #: ``n_cameras`` is None), ``"legs"`` (:func:`refit_legs`, on a sparser rig, with
         #: ``leg_refit_bend`` > 0) or None.
         self.refit_mode: str | None = None
-        if settings.refit_after > 0 and settings.refine_shape:
+        if settings.refit_after > 0 and settings.refine_shape and body is None:
             if n_cameras is None or n_cameras >= settings.refit_min_cameras:
                 self.refit_mode = "full"
             elif settings.leg_refit_bend > 0.0:
@@ -657,6 +663,20 @@ class FrameTracker:
             # A deeper bend shows the hips better: tried again when one comes.
             self._refit_state = "waiting"
 
+    @property
+    def learnt_body(self) -> BodyModel | None:
+        """The body the legs' refit replaced the initialisation's with, for a second pass.
+
+        None when no legs' refit was taken up (a second pass would repeat this one), when
+        a known ``body`` was given, and after the full refit of a dense rig: its body,
+        fitted to bent frames, tracks the frames before it no better than the spread-arms
+        frame's did (measured, docs/tracker.md "Two passes"), while the legs' split it
+        corrects holds the pelvis centimetres low in every frame before it.
+        """
+        if self.refit_mode != "legs" or self.refit_frame is None:
+            return None
+        return self.model
+
     def _take_up(self, fit: FramesFit, model: BodyModel, frame: int) -> None:
         old = self.tracker
         assert old is not None and self.initialisation is not None
@@ -773,7 +793,7 @@ class FrameTracker:
         """The spread-arms initialisation and a tracker started from it (NoSpreadPose)."""
         ini = initialise(voxels, self.voxel_size, self.rng,
                          max_distance=self.settings.tracker.max_distance,
-                         shape=self.settings.refine_shape)
+                         shape=self.settings.refine_shape, body=self.body)
         colour_model = None
         if colours is not None:
             colour_model = ColourModel.from_initialisation(
@@ -817,9 +837,12 @@ class TakePipeline:
     ----------
     take : Take
     settings : PipelineSettings, optional
+    body : BodyModel, optional
+        A known subject (see :class:`FrameTracker`).
     """
 
-    def __init__(self, take: Take, settings: PipelineSettings | None = None) -> None:
+    def __init__(self, take: Take, settings: PipelineSettings | None = None,
+                 body: BodyModel | None = None) -> None:
         self.take = take
         self.settings = s = settings or PipelineSettings()
         self.grid = ReconstructionGrid(take.volume.min, take.volume.max, s.resolution)
@@ -833,7 +856,7 @@ class TakePipeline:
                                               min_views=hull_min_views(s.min_views,
                                                                        len(take.rig)))
         self.texturer = SurfaceTexturer(take.rig, self.grid) if s.colour else None
-        self.frames = FrameTracker(s, self.voxel_size, cameras=take.rig)
+        self.frames = FrameTracker(s, self.voxel_size, cameras=take.rig, body=body)
 
     @property
     def model(self) -> BodyModel | None:
@@ -844,6 +867,11 @@ class TakePipeline:
     def initialisation(self) -> Initialisation | None:
         """The spread-arms initialisation (None before it)."""
         return self.frames.initialisation
+
+    @property
+    def learnt_body(self) -> BodyModel | None:
+        """:attr:`FrameTracker.learnt_body`."""
+        return self.frames.learnt_body
 
     def run(self, start: int = 0, stop: int | None = None) -> Iterator[TrackedFrame]:
         """Track frames ``start`` to ``stop - 1``; yields smoothed frames in order.
@@ -872,4 +900,44 @@ class TakePipeline:
         yield from self.frames.flush()
 
 
-__all__ = ["FrameTracker", "PipelineSettings", "TakePipeline", "TrackedFrame"]
+def learn_body(take: Take, settings: PipelineSettings | None = None, start: int = 0,
+               stop: int | None = None,
+               on_frame: Callable[[TrackedFrame], None] | None = None) -> TakePipeline:
+    """The first of two passes over a recorded take: track it to learn the subject's shape.
+
+    A live tracker takes up a shape refit from the frame it ran at (on sparse rigs the
+    legs' split, once a knee bent a radian); every frame before it was tracked with the
+    spread-arms frame's shape. Offline the take can be tracked again from its start with
+    the learnt body,
+    ``TakePipeline(take, settings, body=learn_body(take, settings).learnt_body)``
+    (docs/tracker.md, "Two passes").
+
+    Parameters
+    ----------
+    take : Take
+    settings : PipelineSettings, optional
+    start, stop : int
+        The frames tracked, as in :meth:`TakePipeline.run`.
+    on_frame : callable, optional
+        Called with each tracked frame (e.g. a progress bar).
+
+    Returns
+    -------
+    TakePipeline
+        The pipeline after the pass: its :attr:`TakePipeline.learnt_body` is the body the
+        legs' refit learnt (None when none was taken up: a second pass would repeat the
+        first), its ``frames`` tell the refits' outcomes.
+
+    Raises
+    ------
+    NoSpreadPose
+        As :meth:`TakePipeline.run`.
+    """
+    pipeline = TakePipeline(take, settings)
+    for frame in pipeline.run(start, stop):
+        if on_frame is not None:
+            on_frame(frame)
+    return pipeline
+
+
+__all__ = ["FrameTracker", "PipelineSettings", "TakePipeline", "TrackedFrame", "learn_body"]
