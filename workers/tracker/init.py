@@ -1303,6 +1303,10 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
 REFITS: dict[str, Callable[..., FramesFit]] = {"full": refit_body, "legs": refit_legs}
 
 
+#: Levenberg-Marquardt steps :func:`initialise` poses a given body with.
+BODY_POSE_ITERATIONS = 15
+
+
 def _pose_body(body: BodyModel, table: sk.BodyDimensions, candidates: list[F64], voxels: Any,
                voxel_size: float) -> F64:
     """The lowest-cost pose (24,) of a known body on a hull, from table-body poses."""
@@ -1320,8 +1324,10 @@ def _pose_body(body: BodyModel, table: sk.BodyDimensions, candidates: list[F64],
     return best.poses[0]
 
 
-#: Levenberg-Marquardt steps :func:`initialise` poses a given body with.
-BODY_POSE_ITERATIONS = 15
+def _check_cost(model: BodyModel, params: F64, objective: Objective) -> float:
+    """The objective's cost (metres) of a first pose over a fixed sample of every part."""
+    check = StochasticSampler(model).draw(np.random.default_rng(0), TORSO_PARTS + LIMB_PARTS)
+    return objective.cost(params, check)
 
 
 def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
@@ -1368,8 +1374,7 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
     if body is not None:
         params = _pose_body(body, dims, candidates, voxels, voxel_size)
         objective = Objective(body, voxels, voxel_size, max_distance)
-        check = StochasticSampler(body).draw(np.random.default_rng(0), TORSO_PARTS + LIMB_PARTS)
-        return Initialisation(body, params, objective.cost(params, check), m)
+        return Initialisation(body, params, _check_cost(body, params, objective), m)
     if shape:
         # The world's floor where the hull stands on it (DESIGN: z = 0); a hull whose
         # lowest voxels lie elsewhere (a volume not on the floor) gets no anchor.
@@ -1380,9 +1385,7 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
         if final_smd:
             params, cost = refine(model, fit.params, objective, rng, 1)
         else:
-            check = StochasticSampler(model).draw(np.random.default_rng(0),
-                                                  TORSO_PARTS + LIMB_PARTS)
-            params, cost = fit.params, objective.cost(fit.params, check)
+            params, cost = fit.params, _check_cost(model, fit.params, objective)
         return Initialisation(model, params, cost, m)
     model = BodyModel(dims)
     objective = Objective(model, voxels, voxel_size, max_distance)
