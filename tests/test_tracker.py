@@ -902,29 +902,34 @@ def test_heading_search_turns_a_torso_left_behind(model: BodyModel) -> None:
             TrackerSettings(**bad)
 
 
-def test_silhouette_twists_run_only_with_few_cameras(model: BodyModel) -> None:
+def test_silhouette_twists_run_up_to_silhouette_max_cameras(model: BodyModel) -> None:
     # By default the twist starts are judged by the hull's projection; without the
     # cameras track() does not try them (and needs nothing it was not given).
     arm = next(limb for limb in LIMBS if limb.name == "r_arm")
     truth = sk.spread_arms_params((0.0, 0.0, 0.0))
     truth[arm.hinge] = 1.0
     voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
-    # With more cameras than silhouette_max_cameras (8 > 5) they are not tried either.
-    for cameras, tried in ((None, 0), (_ring(), 1), (_ring(8), 0)):
-        tracker = Tracker(model, truth, TrackerSettings(), rng=np.random.default_rng(1))
+    # With more cameras than silhouette_max_cameras (8 > 5 here; the default is 16) they
+    # are not tried either.
+    for cameras, limit, tried in ((None, 16, 0), (_ring(), 16, 1), (_ring(8), 16, 1),
+                                  (_ring(8), 5, 0)):
+        tracker = Tracker(model, truth, TrackerSettings(silhouette_max_cameras=limit),
+                          rng=np.random.default_rng(1))
         r = tracker.track(1, voxels, VOXEL, cameras=cameras)
         assert not r.lost and tracker.twists_tried == tried
 
 
-def test_arm_search_runs_when_an_arm_cost_jumps_on_few_cameras(model: BodyModel) -> None:
+def test_arm_search_runs_when_an_arm_cost_jumps_with_silhouettes(model: BodyModel) -> None:
     arm = next(limb for limb in LIMBS if limb.name == "l_arm")
     steady = sk.spread_arms_params((0.0, 0.0, 0.0))
     moved = steady.copy()
     # The arm swung down and forward between two frames, further than one frame's descent.
     moved[arm.ball] = sk.axis_angle(sk.rotation_matrix(steady[arm.ball]) @ sk.rot_x(-1.2))
     hulls = [perfect_hull(offset_model(model, 0.5 * VOXEL), p) for p in (steady, moved)]
-    for cameras, searched in ((None, False), (_ring(), True), (_ring(8), False)):
-        tracker = Tracker(model, steady, TrackerSettings(), rng=np.random.default_rng(2))
+    for cameras, limit, searched in ((None, 16, False), (_ring(), 16, True),
+                                     (_ring(8), 16, True), (_ring(8), 5, False)):
+        tracker = Tracker(model, steady, TrackerSettings(silhouette_max_cameras=limit),
+                          rng=np.random.default_rng(2))
         for frame in range(1, 4):
             tracker.track(frame, hulls[0], VOXEL, cameras=cameras)
         assert tracker.searches_tried == 0         # the arms' costs at their level

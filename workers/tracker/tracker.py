@@ -340,13 +340,14 @@ class TrackerSettings:
     arm_twist_cost_slack : float
         See ``arm_twist_acceptance``.
     silhouette_max_cameras : int
-        The silhouettes judge (the twist starts run, ``proposal_acceptance`` applies)
-        only on hulls of at most this many cameras (default 5; larger hulls: no twist
-        starts, the proposals by ``"hull"``). They answer the ghost volume of a
-        4-camera hull; with 8 cameras, seeds 0-3, the twist starts gained nothing on
-        `turn` and threw an arm of CC cc_006_10 past 150 mm on two seeds, the
-        silhouette proposals took CMU 131_03 past 150 mm on two (docs/tracker.md,
-        "Session 7").
+        The silhouettes judge (the twist starts and the arm search run,
+        ``proposal_acceptance`` applies) only on hulls of at most this many cameras
+        (default 16, every rig the service is meant for; larger hulls: no twist starts
+        and no search, the proposals by ``"hull"``). They answer the ghost volume of a
+        4-camera hull; with 8 cameras (``silhouette_cameras`` of them drawn) they were
+        off until session 11 (in session 7 they threw arms past 150 mm), and now lower
+        the clips' means by 0.2-0.9 mm over eight seeds with fewer seeds over the bound
+        (docs/tracker.md, "Session 11").
     heading_search_turns : tuple of float
         Radians the whole body is turned about the vertical through the pelvis, the legs
         kept where they are (the hips turned back by as much), for heading starts tried on
@@ -437,7 +438,7 @@ class TrackerSettings:
     arm_search_ratio: float | None = 1.3
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
-    silhouette_max_cameras: int = 5
+    silhouette_max_cameras: int = 16
     silhouette_margin: int = 20
     heading_search_turns: tuple[float, ...] = ()
     heading_search_refits: int = 2
