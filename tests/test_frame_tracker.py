@@ -208,8 +208,9 @@ def test_live_shape_refit_runs_in_a_child_process_and_is_taken_up(
         frame += 1
         assert not ft.push(frame, frame, hull(bent))[0].result.lost  # tracking goes on
         time.sleep(0.05)
-    assert ft.refit_status == "taken" and ft.refit is not None and ft.refit_seconds > 0.0
-    assert ft.refit_outcomes == ["taken"] and ft.refit_mode == "full"
+    # Taken; then the dense rig waits for a knee bent leg_refit_bend for the legs' split.
+    assert ft.refit_outcomes == ["taken"] and ft.refit is not None and ft.refit_seconds > 0.0
+    assert ft.refit_mode == "full" and ft.refit_kind == "legs" and ft.refit_status == "waiting"
     assert ft.model is not None and ft.tracker is not None and ft.tracker.model is ft.model
     assert abs(ft.model.dims.upper_arm - upper) < 0.5 * abs(table_upper_arm - upper)
     assert child.wait(5.0) == 0 and ft._refit_job is None
@@ -302,7 +303,10 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
         if frame < 13:
             assert legs.refit_status == "waiting", frame   # knees under 1.1 rad
     assert ft.refit is not None and ft.refit_frame is not None and ft.refit_frame >= 10
-    assert ft.refit_status == "taken" and four.refit_status == "off"
+    # The full refit was taken; then, the knees past 1.1 rad, the legs' split was checked
+    # on the 8-camera rig too and kept (the subject has the table's legs).
+    assert ft.refit_outcomes == ["taken", "kept"] and ft.refit_kind == "legs"
+    assert ft.refit_status == "waiting" and four.refit_status == "off"
     assert four.refit is None and four.tracker is not None and four.tracker.model is four.model
     assert four.model is not None and four.model.dims != ft.model.dims
     # The subject has the initialisation's legs (a ghost-free hull shows its crotch): the

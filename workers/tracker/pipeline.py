@@ -153,11 +153,12 @@ class PipelineSettings:
         pose choose the lengths (docs/initialisation.md, 3b); 0 = any rig.
     leg_refit_bend : float
         On rigs below ``refit_min_cameras`` (``refit_after`` and ``refine_shape`` as
-        above): once a knee bent at least this much (radians), the legs' share of
-        the stature is chosen over the knees' most bent frames past it (and again after
-        each choice that kept them, once a knee bent :data:`LEG_REFIT_STEP` more)
-        (:func:`workers.tracker.init.refit_legs`); 0 = never. A knee bent a radian
-        shows where the hip joint is; the walk's 0.3-0.5 rad, with four views, hardly.
+        above), and on denser ones after the full refit: once a knee bent at least this
+        much (radians), the legs' share of the stature is chosen over the knees' most
+        bent frames past it (and again after each choice that kept them, once a knee
+        bent :data:`LEG_REFIT_STEP` more) (:func:`workers.tracker.init.refit_legs`);
+        0 = never. A knee bent a radian shows where the hip joint is; the walk's 0.3-0.5
+        rad, with four views, hardly.
     """
 
     resolution: int = 128
@@ -325,7 +326,8 @@ class FrameTracker:
             raise ValueError(f"n_cameras must be a positive number of cameras, got {n_cameras}")
         #: Which shape refit may run: ``"full"`` (:func:`refit_body`; ``refit_after`` > 0,
         #: ``refine_shape`` and a rig of at least ``refit_min_cameras``, not checked when
-        #: ``n_cameras`` is None), ``"legs"`` (:func:`refit_legs`, on a sparser rig, with
+        #: ``n_cameras`` is None; then, with ``leg_refit_bend`` > 0, the legs' split as
+        #: on a sparser rig), ``"legs"`` (:func:`refit_legs`, on a sparser rig, with
         #: ``leg_refit_bend`` > 0) or None.
         self.refit_mode: str | None = None
         if settings.refit_after > 0 and settings.refine_shape and body is None:
@@ -333,6 +335,9 @@ class FrameTracker:
                 self.refit_mode = "full"
             elif settings.leg_refit_bend > 0.0:
                 self.refit_mode = "legs"
+        #: The refit the next attempt runs (a key of :data:`REFITS`): ``refit_mode``, and
+        #: ``"legs"`` once the full refit is done.
+        self.refit_kind: str | None = self.refit_mode
         self.voxel_size = float(voxel_size)
         self.on_no_spread = on_no_spread
         self.background_init = background_init
@@ -404,7 +409,8 @@ class FrameTracker:
 
         ``"off"`` (not enabled: ``refit_after`` 0, no ``refine_shape``, or a rig below
         ``refit_min_cameras`` with ``leg_refit_bend`` 0), ``"waiting"`` (for the frames;
-        also after a legs' refit that kept the legs, for a deeper bend;
+        also after a legs' refit that kept the legs, for a deeper bend, and after a dense
+        rig's full refit, for the legs' split: :attr:`refit_kind`;
         :attr:`refit_outcomes` lists what each came to), ``"running"``, ``"taken"`` (the
         tracker goes on with the refitted model since :attr:`refit_frame`), ``"kept"``
         (it ran and changed no length enough: the model is kept), ``"failed"`` (live only:
@@ -543,9 +549,9 @@ class FrameTracker:
             return
         self._tracked_since_init += 1
         self._recent_costs.append(float(cost))
-        joints, needed = ((s.refit_joints, s.refit_bend) if self.refit_mode == "full"
+        joints, needed = ((s.refit_joints, s.refit_bend) if self.refit_kind == "full"
                           else (LEG_REFIT_JOINTS, self._leg_refit_needed))
-        if (self.refit_mode == "legs" and len(self._recent_costs) >= 5
+        if (self.refit_kind == "legs" and len(self._recent_costs) >= 5
                 and cost > LEG_REFIT_COST_RATIO * float(np.median(self._recent_costs))):
             # A badly fitted frame's knee bend may be the failure's, not the subject's.
             return
@@ -558,9 +564,9 @@ class FrameTracker:
         bends = [self._refit_store[name][0] for name in joints]
         # Every hinge must have shown its split for the full refit; one bent knee shows
         # where the hips are for both legs.
-        reached = min(bends) if self.refit_mode == "full" else max(bends)
+        reached = min(bends) if self.refit_kind == "full" else max(bends)
         if (self._tracked_since_init >= s.refit_after and reached >= needed
-                and ("init" in self._refit_store or self.refit_mode == "legs")):
+                and ("init" in self._refit_store or self.refit_kind == "legs")):
             self._start_refit()
 
     def _start_refit(self) -> None:
@@ -571,12 +577,12 @@ class FrameTracker:
             # The spread-arms frame shows no hip joint (where four diagonal views see the
             # legs overlap, its ghost volume prefers the table's legs), nor does a knee
             # bent less than leg_refit_bend (at 0.4-0.7 rad the ghost prefers short legs).
-            if self.refit_mode == "legs" and (name == "init"
+            if self.refit_kind == "legs" and (name == "init"
                                               or bend < self.settings.leg_refit_bend):
                 continue
             if not any(v is voxels for v, _ in stored):
                 stored.append((voxels, params))
-        if self.refit_mode == "legs":
+        if self.refit_kind == "legs":
             # Kept for a later attempt, should this one keep the legs.
             bend = max(self._refit_store[name][0] for name in LEG_REFIT_JOINTS)
             self._leg_refit_needed = bend + LEG_REFIT_STEP
@@ -592,8 +598,8 @@ class FrameTracker:
             return
         output: tuple[FramesFit, BodyModel] | BaseException
         try:
-            assert self.refit_mode is not None
-            fit = REFITS[self.refit_mode](model.dims, model.shape, poses, hulls,
+            assert self.refit_kind is not None
+            fit = REFITS[self.refit_kind](model.dims, model.shape, poses, hulls,
                                           self.voxel_size)
             output = (fit, model.with_shape(fit.dims, fit.shape))
         except Exception as exc:  # raised by _collect_refit, as the live path's
@@ -604,7 +610,7 @@ class FrameTracker:
     def _start_refit_child(self, model: BodyModel, poses: list[np.ndarray],
                            hulls: list[np.ndarray]) -> None:
         """The live refit in :mod:`workers.tracker.refit_child`; a thread waits for it."""
-        job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE, self.refit_mode),
+        job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE, self.refit_kind),
                            protocol=pickle.HIGHEST_PROTOCOL)
         # The child imports this package from where the parent did, installed or not.
         env = dict(os.environ)
@@ -659,8 +665,15 @@ class FrameTracker:
         self.refit_outcomes.append("taken" if taken else "kept")
         if taken:
             self._take_up(fit, model, frame)
-        if self.refit_mode == "legs" and not taken and self._leg_refit_needed <= math.pi:
+        if self.refit_kind == "legs" and not taken and self._leg_refit_needed <= math.pi:
             # A deeper bend shows the hips better: tried again when one comes.
+            self._refit_state = "waiting"
+        elif self.refit_kind == "full" and self.settings.leg_refit_bend > 0.0:
+            # The full refit's frames are the first whose hinges all bent a little; a knee
+            # bent a radian later still shows the hips better (docs/tracker.md, "Session 11").
+            self.refit_kind = "legs"
+            self._leg_refit_needed = self.settings.leg_refit_bend
+            self._refit_store.clear()
             self._refit_state = "waiting"
 
     @property
