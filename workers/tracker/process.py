@@ -101,7 +101,7 @@ def log_refit(stream: FrameTracker) -> None:
     """Say when a shape refit starts, and what it came to (on the log, once each)."""
     if stream.refit_status == "running":
         if stream.background_init:
-            what = REFIT_NAMES.get(stream.refit_mode or "", "shape")
+            what = REFIT_NAMES.get(stream.refit_kind or "", "shape")
             log("tracker", f"{what} refit started over the most bent frames (in a child "
                            "process)")
         return
