@@ -92,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
         print("pass 1: " + refit_summary(first.frames.refit_outcomes, first.frames.refit_mode,
                                          first.frames.refit_frame, first.model)
               + ("" if body is not None else "; pass 2 repeats it"))
+        del first  # its hull tables, before the second pass loads its own
     pipeline = TakePipeline(take, settings, body=body)
     logger = None
     if args.rrd:
