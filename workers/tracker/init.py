@@ -859,6 +859,17 @@ START_HANDS: tuple[float, ...] = (1.0,)
 START_TIE = 0.003
 
 
+def _raised(params: F64, legs_gain: float) -> F64:
+    """A spread pose (24,) with the pelvis raised for legs ``legs_gain`` metres longer.
+
+    The feet stay on the floor: the legs, abducted by the left hip's angle, lift the
+    pelvis by the gain times its cosine.
+    """
+    raised = params.copy()
+    raised[2] += legs_gain * math.cos(float(np.linalg.norm(params[sk.L_HIP])))
+    return raised
+
+
 def fit_body(dims: sk.BodyDimensions, poses: list[F64], voxels: Any, voxel_size: float,
              start_iterations: int = 5, iterations: int = 15,
              floor: float | None = None) -> ShapeFit:
@@ -882,9 +893,7 @@ def fit_body(dims: sk.BodyDimensions, poses: list[F64], voxels: Any, voxel_size:
                 start = {"thigh": legs, "shank": legs,
                          "spine": 1.0 - (legs - 1.0) * leg / dims.spine,
                          "hand": hands, "forearm": arm, "upper_arm": arm}
-                # Longer legs lift the pelvis (the feet stay on the floor).
-                lifted = p.copy()
-                lifted[2] += (legs - 1.0) * leg * math.cos(float(np.linalg.norm(p[sk.L_HIP])))
+                lifted = _raised(p, (legs - 1.0) * leg)
                 fit = fit_shape(dims, lifted, voxels, voxel_size, start_iterations,
                                 linear=linear, factors=start, floor=floor)
                 if best_here is None or fit.cost < best_here.cost * (1.0 - START_TIE):
@@ -1314,9 +1323,7 @@ def _pose_body(body: BodyModel, table: sk.BodyDimensions, candidates: list[F64],
     rise = ((body.dims.thigh + body.dims.shank + body.dims.ankle_height)
             - (table.thigh + table.shank + table.ankle_height))
     for p in candidates:
-        lifted = p.copy()
-        lifted[2] += rise * math.cos(float(np.linalg.norm(p[sk.L_HIP])))  # feet on the floor
-        fit = fit_shape_frames(body.dims, body.shape, [lifted], [voxels], voxel_size,
+        fit = fit_shape_frames(body.dims, body.shape, [_raised(p, rise)], [voxels], voxel_size,
                                BODY_POSE_ITERATIONS, free_shape=False)
         if best is None or fit.cost < best.cost:
             best = fit
