@@ -41,6 +41,7 @@ from workers.tracker.tracker import (
     reach_with_extreme,
     smooth_trajectory,
     swivel_limb,
+    turn_body,
     turn_heading,
     two_link_ik,
     unexplained_voxels,
@@ -344,6 +345,42 @@ def test_lost_when_the_subject_vanishes(model: BodyModel) -> None:
     assert tracker.track(2, np.zeros((0, 3), np.float32), VOXEL).lost
     assert not tracker.track(3, perfect_hull(model, truth), VOXEL).lost
     assert tracker.lost_run == 0
+
+
+def test_turn_body_turns_every_joint_about_the_pelvis(model: BodyModel) -> None:
+    p = procedural_motion("kick", 30, 30.0, position=(0.3, -0.2), heading=0.4)[12]
+    turned = turn_body(p, 2.5)
+    before, after = model.joints(p), model.joints(turned)
+    pelvis = before["pelvis"]
+    c, s = math.cos(2.5), math.sin(2.5)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    for name, joint in before.items():
+        np.testing.assert_allclose(after[name], pelvis + rz @ (joint - pelvis), atol=1e-9)
+    np.testing.assert_array_equal(turn_body(p, 0.0), p)
+    with pytest.raises(ValueError, match="shape"):
+        turn_body(p[:6], 1.0)
+
+
+@pytest.mark.parametrize("headings", [1, 8])
+def test_recovery_after_a_lost_frame_finds_a_body_turned_away(model: BodyModel,
+                                                               headings: int) -> None:
+    # The cartwheel case (docs/tracker.md, "Session 12"): while the track was lost the
+    # subject turned; the last good pose faces 150 degrees away from the body in the hull.
+    # An asymmetric pose (a kick, one arm forward), so that no turned body fits as well.
+    truth = procedural_motion("kick", 30, 30.0, heading=0.3)[10]
+    truth[sk.R_SHOULDER] = (0.0, -1.0, 0.0)
+    tracker = Tracker(model, turn_body(truth, math.radians(150.0)),
+                      TrackerSettings(recovery_headings=headings), rng=np.random.default_rng(3))
+    tracker.lost_run = 1
+    r = tracker.track(1, perfect_hull(model, truth), VOXEL)
+    got, want = model.joints(r.params), model.joints(truth)
+    error = np.mean([np.linalg.norm(got[n] - want[n]) for n in sk.LIMB_JOINTS])
+    if headings == 1:
+        assert error > 0.2        # the wider search from the last pose alone stays turned
+    else:
+        assert not r.lost and error < 0.03
+    with pytest.raises(ValueError, match="recovery_headings"):
+        TrackerSettings(recovery_headings=0)
 
 
 def _result(frame: int, value: float, lost: bool = False) -> FrameResult:
@@ -725,11 +762,16 @@ def test_lead_stage_fits_every_part_from_the_prediction_before_the_torso(
     assert scaled[:4] == [True, False, False, True]       # the torso's steps scaled
     np.testing.assert_allclose(calls[0][2], truth[0])
     assert not np.allclose(calls[1][2], truth[0])
-    # After a lost frame the wider search replaces it.
+    # After a lost frame the wider search replaces it, from the last pose and from it
+    # turned to the other recovery headings.
     calls.clear()
     tracker.lost_run = 1
+    last = tracker.current.copy()
     tracker.track(2, perfect_hull(model, truth[2]), VOXEL)
-    assert [(n, it) for n, it, _ in calls[:2]] == [(24, 50), (6, 30)]
+    headings = tracker.settings.recovery_headings
+    assert [(n, it) for n, it, _ in calls[:headings + 1]] == [(24, 50)] * headings + [(6, 30)]
+    np.testing.assert_allclose(calls[0][2], last)
+    np.testing.assert_allclose(calls[1][2], turn_body(last, 2 * math.pi / headings))
     with pytest.raises(ValueError, match="lead_iterations"):
         TrackerSettings(lead_iterations=-1)
     with pytest.raises(ValueError, match="torso_parts"):

@@ -64,7 +64,9 @@ voxels: a tracked frame scores about one voxel) or fewer than
 ``lost_coverage`` of the samples (default 60 %) find a voxel within
 ``max_distance``. Lost frames are written with ``"lost": true``; the tracker
 keeps the last good state, retries from it with a wider search (twice the
-iterations, all 24 DOF) on the next frames, and the pipeline re-initialises
+iterations, all 24 DOF) on the next frames, from the last pose and from it
+turned to ``recovery_headings`` headings about the vertical (default 8), the
+fit with the lowest check cost going on, and the pipeline re-initialises
 when the spread-arms pose is detected again.
 
 Smoothing
@@ -189,6 +191,14 @@ class TrackerSettings:
         Matched fraction below which a frame is lost.
     check_quota : int
         Samples per part of the lost-track check.
+    recovery_headings : int
+        After a lost frame the wider search runs from the last good pose turned about the
+        vertical through its pelvis to this many headings evenly spaced (the whole body
+        turned; 1: the last pose alone), and the fit whose check cost is lowest goes on
+        (:meth:`Tracker.recover`). A subject that turns fast while the track is lost
+        (CMU 05_06's cartwheel: 8 degrees per frame while upside down) came back facing
+        the wrong way, half a turn off, and stayed so for 20 frames (docs/tracker.md,
+        "Session 12").
     smoothing_width : int
         Odd width of the output's moving average (1: off).
     limb_retry : bool
@@ -398,6 +408,7 @@ class TrackerSettings:
     lost_cost: float = 0.04
     lost_coverage: float = 0.6
     check_quota: int = 6
+    recovery_headings: int = 8
     smoothing_width: int = 5
     limb_retry: bool = False
     retry_ratio: float = 1.5
@@ -456,6 +467,9 @@ class TrackerSettings:
             raise ValueError(f"sampling must be stochastic or deterministic, got {self.sampling!r}")
         if self.torso_iterations < 1 or self.limb_iterations < 1:
             raise ValueError("iteration caps must be at least 1")
+        if self.recovery_headings < 1:
+            raise ValueError(f"recovery_headings must be >= 1 (1: the last pose alone), "
+                             f"got {self.recovery_headings}")
         if self.smoothing_width < 1 or self.smoothing_width % 2 == 0:
             raise ValueError(f"smoothing_width must be a positive odd number, "
                              f"got {self.smoothing_width}")
@@ -772,6 +786,21 @@ def turn_heading(params: Any, angle: float) -> F64:
     p[sk.TORSO_R] = sk.axis_angle(turned)
     for hip in (sk.L_HIP, sk.R_HIP):
         p[hip] = sk.axis_angle(turned.T @ torso @ sk.rotation_matrix(p[hip]))
+    return p
+
+
+def turn_body(params: Any, angle: float) -> F64:
+    """``params`` (24,) with the whole body turned by ``angle`` radians about the
+    vertical through the pelvis (the limbs follow the torso).
+
+    Returns a new array; the pelvis stays where it is.
+    """
+    p = np.array(params, dtype=np.float64)
+    if p.shape != (24,) or not math.isfinite(angle):
+        raise ValueError(f"params must have shape (24,) and angle be finite, got {p.shape}, "
+                         f"{angle}")
+    if angle:
+        p[sk.TORSO_R] = sk.axis_angle(sk.rot_z(angle) @ sk.rotation_matrix(p[sk.TORSO_R]))
     return p
 
 
@@ -1405,11 +1434,7 @@ class Tracker:
         scale = 2 if self.lost_run else 1
         iterations = 0
         if self.lost_run:
-            # Wider search: everything free at once, twice the iterations.
-            res = self.all_parts_optimizer.minimise(objective, start, ALL_FREE, ALL_PARTS,
-                                                    self.sampler, self.rng,
-                                                    scale * s.limb_iterations)
-            start, iterations = res.params, res.iterations
+            start, iterations = self.recover(objective, start)
         if s.lead_iterations and not self.lost_run:
             lead = self.all_parts_optimizer.minimise(objective, start, ALL_FREE, ALL_PARTS,
                                                      self.sampler, self.rng, s.lead_iterations)
@@ -1459,6 +1484,34 @@ class Tracker:
         ms = (time.perf_counter() - t0) * 1e3
         return FrameResult(frame, params.copy(), check.cost, check.coverage, iterations,
                            False, ms)
+
+    def recover(self, objective: Objective, last: F64) -> tuple[F64, int]:
+        """The wider search after a lost frame, from ``last`` (24,), the last good pose.
+
+        Everything free at once, twice ``limb_iterations``, from the last pose and from
+        it turned to ``recovery_headings`` headings in all (:func:`turn_body`); the fit
+        with the lowest cost on one whole-body check sample is returned, with the
+        iterations spent.
+        """
+        s = self.settings
+        if s.recovery_headings == 1:
+            res = self.all_parts_optimizer.minimise(objective, last, ALL_FREE, ALL_PARTS,
+                                                    self.sampler, self.rng,
+                                                    2 * s.limb_iterations)
+            return res.params, res.iterations
+        ids = self._check_sampler.draw(self._check_rng, ALL_PARTS)
+        best, best_cost, iterations = last, math.inf, 0
+        for k in range(s.recovery_headings):
+            start = constrain(turn_body(last, 2.0 * math.pi * k / s.recovery_headings),
+                              s.limits)
+            res = self.all_parts_optimizer.minimise(objective, start, ALL_FREE, ALL_PARTS,
+                                                    self.sampler, self.rng,
+                                                    2 * s.limb_iterations)
+            iterations += res.iterations
+            cost = objective.evaluate(res.params, ids).cost
+            if cost < best_cost:
+                best, best_cost = res.params, cost
+        return best, iterations
 
     def limb_cost(self, objective: Objective, params: Any, limb: Limb) -> float:
         """Mean distance (metres) of the limb's fixed check sample at ``params``."""
