@@ -777,13 +777,9 @@ def turn_heading(params: Any, angle: float) -> F64:
 
     Returns a new array; the pelvis stays where it is.
     """
-    p = np.array(params, dtype=np.float64)
-    if p.shape != (24,) or not math.isfinite(angle):
-        raise ValueError(f"params must have shape (24,) and angle be finite, got {p.shape}, "
-                         f"{angle}")
-    torso = sk.rotation_matrix(p[sk.TORSO_R])
-    turned = sk.rot_z(angle) @ torso
-    p[sk.TORSO_R] = sk.axis_angle(turned)
+    p = turn_body(params, angle)
+    torso = sk.rotation_matrix(np.asarray(params, dtype=np.float64)[sk.TORSO_R])
+    turned = sk.rotation_matrix(p[sk.TORSO_R])
     for hip in (sk.L_HIP, sk.R_HIP):
         p[hip] = sk.axis_angle(turned.T @ torso @ sk.rotation_matrix(p[hip]))
     return p
