@@ -154,11 +154,17 @@ def test_shape_refit_over_bent_elbow_frames_moves_the_upper_arm_towards_the_trut
     ft = FrameTracker(settings, 0.02)
     start = spread_arms_params((0.1, 0.2, 0.0), 0.5, dims=dims)
     out = []
+    history_at_take_up = None
     for frame in range(9):
         p = start.copy()
         p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.2)  # bending from frame 2 on
+        before = ft.tracker
         out += ft.push(frame, frame, hull(p))
+        if before is not None and ft.tracker is not before and history_at_take_up is None:
+            history_at_take_up = len(ft.tracker.recent_poses)
     assert ft.refit is not None and ft.refit_frame is not None
+    # The new tracker goes on with the motion's history (the prediction's spin rule).
+    assert history_at_take_up == ft.settings.tracker.spin_frames + 1
     assert ft.model is not None and ft.initialisation is not None
     initial = out[0].dims
     assert initial is not None

@@ -40,6 +40,7 @@ from workers.tracker.tracker import (
     prediction_gains,
     reach_with_extreme,
     smooth_trajectory,
+    spin_gains,
     swivel_limb,
     turn_body,
     turn_heading,
@@ -573,6 +574,80 @@ def test_prediction_extrapolates_the_legs_with_their_own_gain(model: BodyModel) 
     gains = prediction_gains(settings)
     assert np.count_nonzero(gains == 1.0) == 8
     np.testing.assert_allclose(prediction_gains(TrackerSettings()), 0.5)
+
+
+def _spin_gains_reference(recent: np.ndarray, settings: TrackerSettings) -> np.ndarray:
+    # Component by component, frame by frame: the plain reading of the rule.
+    gains = np.full(24, settings.prediction_damping)
+    k = settings.spin_frames
+    if settings.spin_prediction_damping is None or len(recent) < k + 1:
+        return gains
+    for i in range(3, 6):
+        changes = [recent[-j][i] - recent[-j - 1][i] for j in range(1, k + 1)]
+        if all(c > settings.spin_rate for c in changes) or all(
+                c < -settings.spin_rate for c in changes):
+            gains[i] = settings.spin_prediction_damping
+    return gains
+
+
+def test_spin_gains_follow_a_spin_and_leave_swings_and_slow_turns_alone() -> None:
+    settings = TrackerSettings()
+    rng = np.random.default_rng(5)
+    start = sk.rest_params()
+    steps = {
+        "spin about z": [(5, 0.2)] * 4,
+        "spin the other way about x": [(3, -0.08)] * 4,
+        "a slow turn": [(5, 0.03)] * 4,
+        "a swing that reverses": [(5, 0.2), (5, 0.2), (5, 0.2), (5, -0.2)],
+        "too short a run": [(5, 0.2)] * 2,
+    }
+    spun = {}
+    for name, run in steps.items():
+        poses = [start.copy()]
+        for index, step in run:
+            nxt = poses[-1] + rng.normal(0.0, 0.003, 24)     # the fit's jitter
+            nxt[index] = poses[-1][index] + step
+            poses.append(nxt)
+        recent = np.array(poses)
+        gains = spin_gains(recent, settings)
+        np.testing.assert_array_equal(gains, _spin_gains_reference(recent, settings))
+        spun[name] = np.flatnonzero(gains == 0.9).tolist()
+        off = spin_gains(recent, TrackerSettings(spin_prediction_damping=None))
+        np.testing.assert_array_equal(off, 0.5)
+    assert spun == {"spin about z": [5], "spin the other way about x": [3], "a slow turn": [],
+                    "a swing that reverses": [], "too short a run": []}
+    with pytest.raises(ValueError, match="recent must have shape"):
+        spin_gains(np.zeros((4, 6)), settings)
+    with pytest.raises(ValueError, match="spin_prediction_damping"):
+        TrackerSettings(spin_prediction_damping=1.5)
+    with pytest.raises(ValueError, match="spin_rate"):
+        TrackerSettings(spin_rate=0.0)
+
+
+def test_a_spinning_body_is_followed_closer_with_the_spin_rule(model: BodyModel) -> None:
+    # A body turning 0.4 rad (23 degrees) per frame on perfect hulls: half the velocity
+    # leaves it behind by more each frame; the spin rule's 0.9 keeps up (docs/tracker.md,
+    # "Session 12": CMU 05_06's spin).
+    pose = procedural_motion("kick", 30, 30.0)[10]
+    pose[sk.R_SHOULDER] = (0.0, -1.0, 0.0)
+    truth = [turn_body(pose, 0.4 * f) for f in range(14)]
+    late_error = {}
+    for spin in (None, 0.9):
+        tracker = Tracker(model, truth[0], TrackerSettings(spin_prediction_damping=spin),
+                          rng=np.random.default_rng(0))
+        errors = []
+        for f in range(1, 14):
+            r = tracker.track(f, perfect_hull(model, truth[f]), VOXEL)
+            assert not r.lost
+            got, want = model.joints(r.params), model.joints(truth[f])
+            errors.append(np.mean([np.linalg.norm(got[n] - want[n]) for n in sk.LIMB_JOINTS]))
+        assert len(tracker.recent_poses) == tracker.settings.spin_frames + 1
+        late_error[spin] = float(np.mean(errors[-5:]))
+    assert late_error[0.9] < 0.6 * late_error[None]
+    # A lost frame breaks the run: the next tracked frame starts it again.
+    tracker.track(14, np.zeros((0, 3), np.float32), VOXEL)
+    tracker.track(15, perfect_hull(model, truth[13]), VOXEL)
+    assert len(tracker.recent_poses) == 1
 
 
 def test_two_link_ik_reaches_a_reachable_target_exactly(model: BodyModel) -> None:

@@ -697,6 +697,7 @@ class FrameTracker:
                                 == model.n_vertices) else None
         tracker = Tracker(model, old.current, self.settings.tracker, self.rng, colour)
         tracker.previous = old.previous
+        tracker.recent_poses = old.recent_poses
         tracker.lost_run = old.lost_run
         self.tracker = tracker
         self.initialisation = replace(self.initialisation, model=model)

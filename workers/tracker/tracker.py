@@ -10,7 +10,12 @@ One frame (paper Fig. 9 and section 4.4)
    optimiser corrects either way. Axis-angle differences are taken
    component-wise, accurate for the small changes between frames (the
    projection keeps consecutive axis-angle vectors on the same branch). After
-   a lost frame the velocity is dropped.
+   a lost frame the velocity is dropped. A torso rotation component that has
+   changed by more than ``spin_rate`` (0.05 rad) per frame in one direction over
+   the last ``spin_frames`` (3) frames is a spin, not a swing about to reverse,
+   and gets the gain ``spin_prediction_damping`` (0.9) instead
+   (:func:`spin_gains`; CMU 05_06's spin after the cartwheel, 16 degrees per
+   frame, left the half-velocity prediction 114 degrees behind).
 2. **Lead** (``lead_iterations``, default 20; 0: the paper's order). All 24
    DOF with samples on every part, from the prediction (the optimiser of step
    4), so that the torso stage starts from a whole-body fit: with 4 cameras
@@ -183,6 +188,18 @@ class TrackerSettings:
         A swinging leg moves fast (0.1 rad of hip and 0.3 rad of knee per frame in
         ``walk_circle``) and a damped prediction leaves it behind, while more
         velocity on the torso and arms overshoots in ``turn`` (docs/tracker.md).
+    spin_prediction_damping : float or None
+        k for a torso rotation component in a spin (``spin_frames`` frame-to-frame
+        changes in a row all beyond ``spin_rate`` the same way); None: no spin rule.
+        Half the velocity left a dancer's 16-degree-per-frame spin 114 degrees behind
+        within 20 frames; the threshold keeps swings, sways and slow turns at
+        ``prediction_damping``, where more velocity overshoots (docs/tracker.md,
+        "Session 12").
+    spin_rate : float
+        Radians per frame a torso rotation component must change by, every frame of
+        the run, to count as a spin.
+    spin_frames : int
+        Consecutive frame-to-frame changes that make a spin.
     max_distance : float
         Samples farther from every voxel are unmatched, metres.
     lost_cost : float
@@ -404,6 +421,9 @@ class TrackerSettings:
     inside_weight: float = 1.0
     prediction_damping: float = 0.5
     leg_prediction_damping: float | None = None
+    spin_prediction_damping: float | None = 0.9
+    spin_rate: float = 0.05
+    spin_frames: int = 3
     max_distance: float = 0.15
     lost_cost: float = 0.04
     lost_coverage: float = 0.6
@@ -478,6 +498,13 @@ class TrackerSettings:
         if self.leg_prediction_damping is not None and not (
                 0.0 <= self.leg_prediction_damping <= 1.0):
             raise ValueError("leg_prediction_damping must lie in [0, 1]")
+        if (self.spin_prediction_damping is not None
+                and not 0.0 <= self.spin_prediction_damping <= 1.0) \
+                or not self.spin_rate > 0.0 or self.spin_frames < 1:
+            raise ValueError(f"spin_prediction_damping must lie in [0, 1] (or be None), "
+                             f"spin_rate be > 0 and spin_frames >= 1; got "
+                             f"{self.spin_prediction_damping}, {self.spin_rate}, "
+                             f"{self.spin_frames}")
         if self.final_iterations < 0:
             raise ValueError("final_iterations must be non-negative")
         if self.lead_iterations < 0:
@@ -1247,6 +1274,37 @@ def prediction_gains(settings: TrackerSettings) -> F64:
     return gains
 
 
+def spin_gains(recent: Any, settings: TrackerSettings) -> F64:
+    """Velocity gains (24,) of the prediction from the last tracked poses.
+
+    Parameters
+    ----------
+    recent : array_like, shape (K, 24)
+        The last K tracked parameter vectors, oldest first (consecutive frames).
+    settings : TrackerSettings
+
+    Returns
+    -------
+    ndarray, shape (24,)
+        :func:`prediction_gains`, with ``spin_prediction_damping`` for each torso
+        rotation component whose last ``spin_frames`` changes (needing K >
+        ``spin_frames``) all exceed ``spin_rate`` radians in the same direction.
+    """
+    gains = prediction_gains(settings)
+    poses = np.asarray(recent, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] != sk.N_PARAMS:
+        raise ValueError(f"recent must have shape (K, {sk.N_PARAMS}), got {poses.shape}")
+    k = settings.spin_frames
+    if settings.spin_prediction_damping is None or len(poses) <= k:
+        return gains
+    steps = np.diff(poses[-(k + 1):, sk.TORSO_R], axis=0)        # (k, 3), radians
+    spinning = (np.all(steps > settings.spin_rate, axis=0)
+                | np.all(steps < -settings.spin_rate, axis=0))
+    gains[sk.TORSO_R] = np.where(spinning, settings.spin_prediction_damping,
+                                 gains[sk.TORSO_R])
+    return gains
+
+
 def final_step_scale(settings: TrackerSettings) -> F64:
     """Step-size factors (24,) of the all-parts stage (``final_torso_scale``, see there)."""
     scale = np.ones(sk.N_PARAMS)
@@ -1356,19 +1414,24 @@ class Tracker:
         p0 = constrain(initial_params, s.limits)
         self.current: F64 = p0
         self.previous: F64 | None = None
+        #: The last ``spin_frames`` + 1 tracked poses (24,), oldest first (:func:`spin_gains`).
+        self.recent_poses: list[F64] = []
         self.lost_run = 0
 
     def predict(self) -> F64:
         """The predicted parameters (24,) of the next frame."""
         if self.previous is None or self.lost_run:
             return self.current.copy()
-        return constrain(self.current + prediction_gains(self.settings)
-                         * (self.current - self.previous), self.settings.limits)
+        gains = spin_gains(self.recent_poses, self.settings) if self.recent_poses \
+            else prediction_gains(self.settings)
+        return constrain(self.current + gains * (self.current - self.previous),
+                         self.settings.limits)
 
     def reset(self, params: Any) -> None:
         """Restart from ``params`` (24,) (re-initialisation), forgetting the velocity."""
         self.current = constrain(params, self.settings.limits)
         self.previous = None
+        self.recent_poses = []
         self.lost_run = 0
 
     def objective(self, voxels: Any, voxel_size: float,
@@ -1474,6 +1537,9 @@ class Tracker:
         if self.colour is not None and objective.colour is not None:
             self._update_colour(limbs, torso, voxel_colours)
         self.previous = None if self.lost_run else self.current
+        # The poses of consecutive tracked frames only (a lost run breaks the sequence).
+        kept = self.recent_poses[-self.settings.spin_frames:] if not self.lost_run else []
+        self.recent_poses = [*kept, params]
         self.current = params
         self.lost_run = 0
         self._tracked_frames += 1
