@@ -611,7 +611,7 @@ def test_spin_gains_follow_a_spin_and_leave_swings_and_slow_turns_alone() -> Non
         recent = np.array(poses)
         gains = spin_gains(recent, settings)
         np.testing.assert_array_equal(gains, _spin_gains_reference(recent, settings))
-        spun[name] = np.flatnonzero(gains == 0.9).tolist()
+        spun[name] = np.flatnonzero(gains == settings.spin_prediction_damping).tolist()
         off = spin_gains(recent, TrackerSettings(spin_prediction_damping=None))
         np.testing.assert_array_equal(off, 0.5)
     assert spun == {"spin about z": [5], "spin the other way about x": [3], "a slow turn": [],
@@ -626,13 +626,13 @@ def test_spin_gains_follow_a_spin_and_leave_swings_and_slow_turns_alone() -> Non
 
 def test_a_spinning_body_is_followed_closer_with_the_spin_rule(model: BodyModel) -> None:
     # A body turning 0.4 rad (23 degrees) per frame on perfect hulls: half the velocity
-    # leaves it behind by more each frame; the spin rule's 0.9 keeps up (docs/tracker.md,
+    # leaves it behind by more each frame; the spin rule's full velocity keeps up (docs/tracker.md,
     # "Session 12": CMU 05_06's spin).
     pose = procedural_motion("kick", 30, 30.0)[10]
     pose[sk.R_SHOULDER] = (0.0, -1.0, 0.0)
     truth = [turn_body(pose, 0.4 * f) for f in range(14)]
     late_error = {}
-    for spin in (None, 0.9):
+    for spin in (None, 1.0):
         tracker = Tracker(model, truth[0], TrackerSettings(spin_prediction_damping=spin),
                           rng=np.random.default_rng(0))
         errors = []
@@ -643,7 +643,7 @@ def test_a_spinning_body_is_followed_closer_with_the_spin_rule(model: BodyModel)
             errors.append(np.mean([np.linalg.norm(got[n] - want[n]) for n in sk.LIMB_JOINTS]))
         assert len(tracker.recent_poses) == tracker.settings.spin_frames + 1
         late_error[spin] = float(np.mean(errors[-5:]))
-    assert late_error[0.9] < 0.6 * late_error[None]
+    assert late_error[1.0] < 0.6 * late_error[None]
     # A lost frame breaks the run: the next tracked frame starts it again.
     tracker.track(14, np.zeros((0, 3), np.float32), VOXEL)
     tracker.track(15, perfect_hull(model, truth[13]), VOXEL)

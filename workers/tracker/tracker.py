@@ -13,7 +13,7 @@ One frame (paper Fig. 9 and section 4.4)
    a lost frame the velocity is dropped. A torso rotation component that has
    changed by more than ``spin_rate`` (0.05 rad) per frame in one direction over
    the last ``spin_frames`` (3) frames is a spin, not a swing about to reverse,
-   and gets the gain ``spin_prediction_damping`` (0.9) instead
+   and gets the gain ``spin_prediction_damping`` (1: constant velocity) instead
    (:func:`spin_gains`; CMU 05_06's spin after the cartwheel, 16 degrees per
    frame, left the half-velocity prediction 114 degrees behind).
 2. **Lead** (``lead_iterations``, default 20; 0: the paper's order). All 24
@@ -193,8 +193,8 @@ class TrackerSettings:
         changes in a row all beyond ``spin_rate`` the same way); None: no spin rule.
         Half the velocity left a dancer's 16-degree-per-frame spin 114 degrees behind
         within 20 frames; the threshold keeps swings, sways and slow turns at
-        ``prediction_damping``, where more velocity overshoots (docs/tracker.md,
-        "Session 12").
+        ``prediction_damping``, where more velocity overshoots. 1 (a spin at constant
+        angular velocity) measured better than 0.9 (docs/tracker.md, "Session 12").
     spin_rate : float
         Radians per frame a torso rotation component must change by, every frame of
         the run, to count as a spin.
@@ -421,7 +421,7 @@ class TrackerSettings:
     inside_weight: float = 1.0
     prediction_damping: float = 0.5
     leg_prediction_damping: float | None = None
-    spin_prediction_damping: float | None = 0.9
+    spin_prediction_damping: float | None = 1.0
     spin_rate: float = 0.05
     spin_frames: int = 3
     max_distance: float = 0.15
