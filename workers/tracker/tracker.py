@@ -194,7 +194,8 @@ class TrackerSettings:
         Half the velocity left a dancer's 16-degree-per-frame spin 114 degrees behind
         within 20 frames; the threshold keeps swings, sways and slow turns at
         ``prediction_damping``, where more velocity overshoots. 1 (a spin at constant
-        angular velocity) measured better than 0.9 (docs/tracker.md, "Session 12").
+        angular velocity) measured as good as 0.9 or better (docs/tracker.md,
+        "Session 12").
     spin_rate : float
         Radians per frame a torso rotation component must change by, every frame of
         the run, to count as a spin.
