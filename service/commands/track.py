@@ -140,9 +140,7 @@ def run(args: argparse.Namespace) -> int:
         print(refit_summary(pipeline.frames.refit_outcomes, pipeline.frames.refit_mode,
                             pipeline.frames.refit_frame, model))
     else:
-        d = body.dims
-        print(f"pass 2: tracked with the first pass's body (thigh {d.thigh:.3f}, shank "
-              f"{d.shank:.3f}, spine {d.spine:.3f}, upper arm {d.upper_arm:.3f} m) from the "
+        print(f"pass 2: tracked with the first pass's body ({_lengths(body.dims)}) from the "
               "start; the BVH uses these lengths")
     return 0
 
@@ -157,8 +155,12 @@ def refit_summary(outcomes: list[str], mode: str | None, frame: int | None,
         return f"{what} refit: not run" if mode is not None else "shape refit: off"
     line = f"{what} refit: {len(outcomes)} attempt(s), " + ", ".join(outcomes)
     if frame is not None and model is not None:
-        d = model.dims
-        line += (f"; taken up at frame {frame} (thigh {d.thigh:.3f}, shank {d.shank:.3f}, "
-                 f"spine {d.spine:.3f}, upper arm {d.upper_arm:.3f} m); the BVH uses "
+        line += (f"; taken up at frame {frame} ({_lengths(model.dims)}); the BVH uses "
                  "these lengths")
     return line
+
+
+def _lengths(dims: Any) -> str:
+    """The lengths a refit changes, for a summary line (metres)."""
+    return (f"thigh {dims.thigh:.3f}, shank {dims.shank:.3f}, spine {dims.spine:.3f}, "
+            f"upper arm {dims.upper_arm:.3f} m")
