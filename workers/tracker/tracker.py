@@ -1557,24 +1557,21 @@ class Tracker:
         iterations spent.
         """
         s = self.settings
-        if s.recovery_headings == 1:
-            res = self.all_parts_optimizer.minimise(objective, last, ALL_FREE, ALL_PARTS,
-                                                    self.sampler, self.rng,
-                                                    2 * s.limb_iterations)
-            return res.params, res.iterations
-        ids = self._check_sampler.draw(self._check_rng, ALL_PARTS)
-        best, best_cost, iterations = last, math.inf, 0
+        fits, iterations = [], 0
         for k in range(s.recovery_headings):
             start = constrain(turn_body(last, 2.0 * math.pi * k / s.recovery_headings),
                               s.limits)
             res = self.all_parts_optimizer.minimise(objective, start, ALL_FREE, ALL_PARTS,
                                                     self.sampler, self.rng,
                                                     2 * s.limb_iterations)
+            fits.append(res.params)
             iterations += res.iterations
-            cost = objective.evaluate(res.params, ids).cost
-            if cost < best_cost:
-                best, best_cost = res.params, cost
-        return best, iterations
+        if len(fits) == 1:
+            # No choice to make: the check stream is left as the plain wider search leaves it.
+            return fits[0], iterations
+        ids = self._check_sampler.draw(self._check_rng, ALL_PARTS)
+        costs = [objective.evaluate(p, ids).cost for p in fits]
+        return fits[int(np.argmin(costs))], iterations
 
     def limb_cost(self, objective: Objective, params: Any, limb: Limb) -> float:
         """Mean distance (metres) of the limb's fixed check sample at ``params``."""
