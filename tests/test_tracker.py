@@ -28,15 +28,19 @@ from workers.tracker.sampling import (
 from workers.tracker.smd import ALL_FREE, SMD, SMDSettings
 from workers.tracker.tracker import (
     LIMBS,
+    ROTATION_SLICES,
     FrameResult,
     Tracker,
     TrackerSettings,
     TrajectorySmoother,
     end_extent,
+    extrapolate_pose,
     farthest_points,
     final_step_scale,
     hull_target,
     limb_alternatives,
+    mean_pose,
+    nearest_rotation_vector,
     prediction_gains,
     reach_with_extreme,
     smooth_trajectory,
@@ -410,6 +414,82 @@ def test_streaming_smoother_equals_the_offline_filter() -> None:
     assert TrajectorySmoother(1).push(results[1])[0].params[0] == 1.0
 
 
+def test_nearest_rotation_vector_keeps_the_rotation_and_takes_the_closest_chart() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        theta = rng.uniform(0.0, math.pi)
+        ref = axis * (theta + 2.0 * math.pi * int(rng.integers(-2, 3))) + rng.normal(0, 0.3, 3)
+        got = nearest_rotation_vector(axis * theta, ref)
+        np.testing.assert_allclose(sk.rotation_matrix(got), sk.rotation_matrix(axis * theta),
+                                   atol=1e-12)
+        # Brute force over the equivalent vectors u (theta + 2 pi k), |k| <= 3.
+        brute = min((axis * (theta + 2.0 * math.pi * k) for k in range(-3, 4)),
+                    key=lambda c: float(np.sum((c - ref) ** 2)))
+        np.testing.assert_allclose(got, brute, atol=1e-12)
+    # The identity next to a reference near a full turn stays near it.
+    near_turn = np.array([0.0, 0.0, 2.0 * math.pi - 0.01])
+    np.testing.assert_allclose(nearest_rotation_vector(np.zeros(3), near_turn),
+                               [0.0, 0.0, 2.0 * math.pi], atol=1e-12)
+
+
+def test_mean_pose_averages_rotations_as_rotations() -> None:
+    rng = np.random.default_rng(1)
+    centre = rng.normal(0.0, 0.4, sk.N_PARAMS)
+    centre[sk.R_SHOULDER] = [0.05, -3.12, 0.05]      # an arm raised by about a half turn
+    deltas = rng.normal(0.0, 0.05, (5, 5, 3))        # per pose, per rotation: local steps
+    poses = np.repeat(centre[None], 5, axis=0)
+    poses[:, :3] += rng.normal(0.0, 0.02, (5, 3))
+    for i in range(5):
+        for j, part in enumerate(ROTATION_SLICES):
+            rotation = sk.rotation_matrix(centre[part]) @ sk.rotation_matrix(deltas[i, j])
+            poses[i, part] = sk.axis_angle(rotation)      # angle in [0, pi]: charts mixed
+    got = mean_pose(poses, 2)
+    np.testing.assert_allclose(got[:3], poses[:, :3].mean(axis=0), atol=1e-12)
+    for j, part in enumerate(ROTATION_SLICES):
+        # The reference from the known steps: R_i = C exp(d_i), so the rotations' mean is
+        # C exp(mean d_i) up to second order in the steps (0.05 rad: ~3e-3).
+        want = sk.rotation_matrix(centre[part]) @ sk.rotation_matrix(deltas[:, j].mean(axis=0))
+        np.testing.assert_allclose(sk.rotation_matrix(got[part]), want, atol=5e-3)
+        assert np.linalg.norm(got[part] - poses[2, part]) < 0.5     # the centre's chart
+    # The shoulder's vectors lie in two charts (|v| > pi wrapped), the numbers' mean is no
+    # nearby rotation; the rotations' mean is.
+    angles = [np.linalg.norm(q[sk.R_SHOULDER]) for q in poses]
+    assert min(q[sk.R_SHOULDER] @ centre[sk.R_SHOULDER] for q in poses) < 0.0   # mixed
+    naive = sk.rotation_matrix(poses[:, sk.R_SHOULDER].mean(axis=0))
+    ours = sk.rotation_matrix(got[sk.R_SHOULDER])
+    truth = sk.rotation_matrix(centre[sk.R_SHOULDER])
+    assert max(angles) <= math.pi + 1e-12
+    assert np.linalg.norm(ours - truth) < 0.1 < np.linalg.norm(naive - truth)
+
+
+def test_smoother_keeps_a_raised_arm_whose_twist_jumps() -> None:
+    """An arm over the head fitted with twists 90 degrees apart in neighbouring frames."""
+    model = BodyModel()
+    base = np.zeros(sk.N_PARAMS)
+    base[2] = 0.95
+    base[sk.R_SHOULDER] = [0.0, -2.7, 0.0]             # raised sideways past the head
+    arm_axis = model.joint_array(base)[sk.ALL_JOINTS.index("r_elbow")] \
+        - model.joint_array(base)[sk.ALL_JOINTS.index("r_shoulder")]
+    arm_axis /= np.linalg.norm(arm_axis)
+    results = []
+    for i, turn in enumerate([0.0, 0.0, 1.6, 0.0, 1.6]):
+        p = base.copy()
+        # The same arm direction, twisted about the arm's own axis (world frame).
+        rotation = sk.rotation_matrix(arm_axis * turn) @ sk.rotation_matrix(base[sk.R_SHOULDER])
+        p[sk.R_SHOULDER] = sk.axis_angle(rotation)
+        results.append(FrameResult(i, p, 0.0, 1.0, 1, False, 0.0))
+    wrist = sk.ALL_JOINTS.index("r_wrist")
+    want = model.joint_array(base)[wrist]
+    for r in results:           # every frame has its wrist where the base pose has it
+        np.testing.assert_allclose(model.joint_array(r.params)[wrist], want, atol=1e-9)
+    smoothed = smooth_trajectory(results, 5)[2]
+    naive = np.mean([r.params for r in results], axis=0)
+    assert np.linalg.norm(model.joint_array(smoothed.params)[wrist] - want) < 0.01
+    assert np.linalg.norm(model.joint_array(naive)[wrist] - want) > 0.1
+
+
 # -- colour ------------------------------------------------------------------------------------
 
 def test_kmeans_separates_clusters() -> None:
@@ -576,17 +656,53 @@ def test_prediction_extrapolates_the_legs_with_their_own_gain(model: BodyModel) 
     np.testing.assert_allclose(prediction_gains(TrackerSettings()), 0.5)
 
 
+def test_extrapolation_goes_on_along_rotations_not_numbers() -> None:
+    model = BodyModel()
+    gains = np.full(24, 0.5)
+    previous = sk.rest_params()
+    previous[2] = 0.95
+    previous[sk.R_SHOULDER] = [0.0, -2.7, 0.0]         # the arm raised over the head
+    current = previous.copy()
+    current[sk.L_SHOULDER] = [0.0, 0.3, 0.1]
+    # Small steps: the numbers' extrapolation, to first order.
+    following = current.copy()
+    following[sk.L_SHOULDER] = [0.0, 0.4, 0.1 + 0.1 / 3.0]
+    np.testing.assert_allclose(extrapolate_pose(following, current, gains)[sk.L_SHOULDER],
+                               following[sk.L_SHOULDER] + 0.5 * np.array([0.0, 0.1, 0.1 / 3]),
+                               atol=1e-3)
+    # The same twin rotation in the other chart changes nothing.
+    v = previous[sk.R_SHOULDER]
+    twin = previous.copy()
+    twin[sk.R_SHOULDER] = v * (np.linalg.norm(v) - 2.0 * math.pi) / np.linalg.norm(v)
+    np.testing.assert_allclose(extrapolate_pose(current, twin, gains),
+                               extrapolate_pose(current, previous, gains), atol=1e-12)
+    # A raised arm whose fitted twist jumped by 1.6 rad: the wrist stays where it is.
+    joints = model.joint_array(previous)
+    axis = joints[sk.ALL_JOINTS.index("r_elbow")] - joints[sk.ALL_JOINTS.index("r_shoulder")]
+    axis /= np.linalg.norm(axis)
+    twisted = previous.copy()
+    twisted[sk.R_SHOULDER] = sk.axis_angle(sk.rotation_matrix(1.6 * axis)
+                                           @ sk.rotation_matrix(v))
+    wrist = sk.ALL_JOINTS.index("r_wrist")
+    ours = model.joint_array(extrapolate_pose(twisted, previous, gains))[wrist]
+    naive = model.joint_array(twisted + gains * (twisted - previous))[wrist]
+    assert np.linalg.norm(ours - joints[wrist]) < 0.01 < 0.1 < np.linalg.norm(naive - joints[wrist])
+
+
 def _spin_gains_reference(recent: np.ndarray, settings: TrackerSettings) -> np.ndarray:
     # Component by component, frame by frame: the plain reading of the rule.
     gains = np.full(24, settings.prediction_damping)
     k = settings.spin_frames
     if settings.spin_prediction_damping is None or len(recent) < k + 1:
         return gains
-    for i in range(3, 6):
-        changes = [recent[-j][i] - recent[-j - 1][i] for j in range(1, k + 1)]
+    for i in range(3):
+        # The torso's step between frames as a rotation in the world's axes.
+        changes = [sk.axis_angle(sk.rotation_matrix(recent[-j][3:6])
+                                 @ sk.rotation_matrix(recent[-j - 1][3:6]).T)[i]
+                   for j in range(1, k + 1)]
         if all(c > settings.spin_rate for c in changes) or all(
                 c < -settings.spin_rate for c in changes):
-            gains[i] = settings.spin_prediction_damping
+            gains[3 + i] = settings.spin_prediction_damping
     return gains
 
 

@@ -7,10 +7,12 @@ One frame (paper Fig. 9 and section 4.4)
    (default 0.5), projected onto the joint limits. Full constant velocity
    (k = 1) overshoots at every reversal of a limb's motion, no prediction
    (k = 0) lags in fast motion; half the last velocity is a compromise the
-   optimiser corrects either way. Axis-angle differences are taken
-   component-wise, accurate for the small changes between frames (the
-   projection keeps consecutive axis-angle vectors on the same branch). After
-   a lost frame the velocity is dropped. A torso rotation component that has
+   optimiser corrects either way. Rotations are extrapolated on the rotation
+   group (:func:`extrapolate_pose`), not as numbers: a straight arm raised over
+   the head is fitted with twists far apart from frame to frame, and a vector
+   past a half turn has a twin 2 pi away. After a lost frame the velocity is
+   dropped. A torso rotation component (its step in the world's axes,
+   :func:`rotation_step`) that has
    changed by more than ``spin_rate`` (0.05 rad) per frame in one direction over
    the last ``spin_frames`` (3) frames is a spin, not a swing about to reverse,
    and gets the gain ``spin_prediction_damping`` (1: constant velocity) instead
@@ -1267,6 +1269,110 @@ LEG_PARAMS[sk.L_HIP] = LEG_PARAMS[sk.R_HIP] = True
 LEG_PARAMS[[sk.PARAM_NAMES.index("l_knee"), sk.PARAM_NAMES.index("r_knee")]] = True
 
 
+#: The parameter slices that are axis-angle rotations (the torso's and the ball joints').
+ROTATION_SLICES: tuple[slice, ...] = (sk.TORSO_R, sk.L_SHOULDER, sk.R_SHOULDER, sk.L_HIP,
+                                      sk.R_HIP)
+
+
+def nearest_rotation_vector(rvec: Any, reference: Any) -> F64:
+    """The axis-angle vector (3,) of ``rvec``'s rotation that lies closest to ``reference``.
+
+    A rotation by ``theta`` about the unit axis ``u`` is also ``u (theta + 2 pi k)`` for
+    every integer k; the tracker's parameters leave the [0, pi] ball when a limb turns
+    past a half turn, so a rotation computed afresh (a log map, angle in [0, pi]) is put
+    back into the chart its neighbours use.
+    """
+    v = np.asarray(rvec, dtype=np.float64)
+    ref = np.asarray(reference, dtype=np.float64)
+    theta = float(np.linalg.norm(v))
+    if theta > 1e-12:
+        axis = v / theta
+    else:
+        r = float(np.linalg.norm(ref))
+        if r < 1e-12:
+            return v.copy()
+        axis, theta = ref / r, 0.0
+    # The vectors lie on the axis' line, 2 pi apart: the nearest is the one whose
+    # position along the line is nearest the reference's projection onto it.
+    k = round((float(axis @ ref) - theta) / (2.0 * math.pi))
+    return np.asarray(axis * (theta + 2.0 * math.pi * k), dtype=np.float64)
+
+
+def mean_pose(poses: Any, centre: int) -> F64:
+    """The mean (24,) of K parameter vectors, with rotations averaged as rotations.
+
+    Translations, hinges and the neck's two angles are averaged as numbers. Each
+    axis-angle rotation (:data:`ROTATION_SLICES`) is averaged about the centre pose's
+    rotation ``R_c``: ``R_c exp(mean_i log(R_c^T R_i))`` (one step of the Karcher mean),
+    then expressed in the chart nearest the centre's vector. Why: near a half turn (an arm
+    raised over the head) the fit's vectors of neighbouring frames can lie far apart
+    while their rotations (and the joints) do not -- the straight arm's twist is not seen,
+    and a vector leaves the [0, pi] ball -- and the numbers' mean is then a rotation none
+    of the frames had (the built-in ``arm_raise`` at 640x480: a wrist 0.5 m off in the smoothed
+    output, 13-19 mm in the frames averaged).
+
+    Parameters
+    ----------
+    poses : array_like, shape (K, 24)
+        Radians and metres (DESIGN section 3.3 order).
+    centre : int
+        Index of the pose whose rotations anchor the average (the frame being smoothed).
+
+    Returns
+    -------
+    ndarray, shape (24,)
+    """
+    p = np.asarray(poses, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != sk.N_PARAMS or len(p) == 0:
+        raise ValueError(f"poses must have shape (K, {sk.N_PARAMS}) with K >= 1, "
+                         f"got {p.shape}")
+    if not -len(p) <= centre < len(p):
+        raise ValueError(f"centre {centre} is not an index of {len(p)} poses")
+    out = p.mean(axis=0)
+    for part in ROTATION_SLICES:
+        anchor = sk.rotation_matrix(p[centre, part])
+        delta = np.mean([sk.axis_angle(anchor.T @ sk.rotation_matrix(q[part])) for q in p],
+                        axis=0)
+        out[part] = nearest_rotation_vector(
+            sk.axis_angle(anchor @ sk.rotation_matrix(delta)), p[centre, part])
+    return out
+
+
+def rotation_step(before: Any, after: Any) -> F64:
+    """The rotation (3,) from one axis-angle vector's rotation to the next's, in the parent's
+    frame: ``log(R_after R_before^T)``, radians (for the torso the world's axes, so a turn
+    about the vertical is the z component whatever the chart of either vector)."""
+    return sk.axis_angle(sk.rotation_matrix(after) @ sk.rotation_matrix(before).T)
+
+
+def extrapolate_pose(current: Any, previous: Any, gains: Any) -> F64:
+    """The pose (24,) one frame on: ``current + gains (current - previous)``, rotations on
+    the rotation group.
+
+    Each axis-angle rotation (:data:`ROTATION_SLICES`) goes on by its last step
+    (:func:`rotation_step`) scaled component by component: ``exp(g * step) R_current``,
+    in the chart nearest the current vector. Why: two vectors of one rotation (past a half
+    turn), or of a straight arm twisted about itself, lie far apart as numbers, and their
+    difference extrapolated is a rotation the limb never had.
+
+    Parameters
+    ----------
+    current, previous : array_like, shape (24,)
+        The last two tracked poses, radians and metres.
+    gains : array_like, shape (24,)
+        Velocity gains (:func:`prediction_gains`, :func:`spin_gains`).
+    """
+    cur = np.asarray(current, dtype=np.float64)
+    prev = np.asarray(previous, dtype=np.float64)
+    g = np.asarray(gains, dtype=np.float64)
+    out = cur + g * (cur - prev)
+    for part in ROTATION_SLICES:
+        step = g[part] * rotation_step(prev[part], cur[part])
+        out[part] = nearest_rotation_vector(
+            sk.axis_angle(sk.rotation_matrix(step) @ sk.rotation_matrix(cur[part])), cur[part])
+    return out
+
+
 def prediction_gains(settings: TrackerSettings) -> F64:
     """Velocity gains (24,) of the prediction: ``prediction_damping``, the legs' their own."""
     gains = np.full(sk.N_PARAMS, settings.prediction_damping)
@@ -1288,8 +1394,9 @@ def spin_gains(recent: Any, settings: TrackerSettings) -> F64:
     -------
     ndarray, shape (24,)
         :func:`prediction_gains`, with ``spin_prediction_damping`` for each torso
-        rotation component whose last ``spin_frames`` changes (needing K >
-        ``spin_frames``) all exceed ``spin_rate`` radians in the same direction.
+        rotation component whose last ``spin_frames`` steps (:func:`rotation_step`,
+        world axes; needing K > ``spin_frames``) all exceed ``spin_rate`` radians in
+        the same direction.
     """
     gains = prediction_gains(settings)
     poses = np.asarray(recent, dtype=np.float64)
@@ -1298,7 +1405,8 @@ def spin_gains(recent: Any, settings: TrackerSettings) -> F64:
     k = settings.spin_frames
     if settings.spin_prediction_damping is None or len(poses) <= k:
         return gains
-    steps = np.diff(poses[-(k + 1):, sk.TORSO_R], axis=0)        # (k, 3), radians
+    steps = np.array([rotation_step(a[sk.TORSO_R], b[sk.TORSO_R])
+                      for a, b in zip(poses[-(k + 1):-1], poses[-k:], strict=True)])
     spinning = (np.all(steps > settings.spin_rate, axis=0)
                 | np.all(steps < -settings.spin_rate, axis=0))
     gains[sk.TORSO_R] = np.where(spinning, settings.spin_prediction_damping,
@@ -1425,7 +1533,7 @@ class Tracker:
             return self.current.copy()
         gains = spin_gains(self.recent_poses, self.settings) if self.recent_poses \
             else prediction_gains(self.settings)
-        return constrain(self.current + gains * (self.current - self.previous),
+        return constrain(extrapolate_pose(self.current, self.previous, gains),
                          self.settings.limits)
 
     def reset(self, params: Any) -> None:
@@ -2191,9 +2299,7 @@ class TrajectorySmoother:
         r = items[centre]
         if r.lost or self.width == 1:
             return r
-        good = [x.params for x in items[max(0, centre - self.half):centre + self.half + 1]
-                if not x.lost]
-        return replace(r, params=np.mean(good, axis=0))
+        return _smoothed(items[max(0, centre - self.half):centre + self.half + 1], r)
 
     def push(self, result: FrameResult) -> list[FrameResult]:
         """Add the next frame; returns the frames now ready (smoothed), oldest first."""
@@ -2227,9 +2333,15 @@ def smooth_trajectory(results: list[FrameResult], width: int = 5) -> list[FrameR
         if r.lost or width == 1:
             out.append(r)
             continue
-        good = [x.params for x in results[max(0, i - half):i + half + 1] if not x.lost]
-        out.append(replace(r, params=np.mean(good, axis=0)))
+        out.append(_smoothed(results[max(0, i - half):i + half + 1], r))
     return out
+
+
+def _smoothed(window: Sequence[FrameResult], centre: FrameResult) -> FrameResult:
+    """``centre`` with the :func:`mean_pose` of the window's tracked frames."""
+    good = [x for x in window if not x.lost]
+    return replace(centre, params=mean_pose([x.params for x in good],
+                                            next(i for i, x in enumerate(good) if x is centre)))
 
 
 def joint_array(model: BodyModel, params: Any) -> F64:
@@ -2238,8 +2350,9 @@ def joint_array(model: BodyModel, params: Any) -> F64:
     return allj[[sk.ALL_JOINTS.index(n) for n in sk.DESIGN_JOINTS]]
 
 
-__all__ = ["LIMBS", "OPTIMIZERS", "FrameResult", "Limb", "Tracker", "TrackerSettings",
-           "TrajectorySmoother", "end_extent", "hull_target", "joint_array", "limb_alternatives",
-           "limb_reach", "limb_voxel_count", "limbs_in_contact", "make_optimizer",
-           "proposal_count_limit", "reach_with_extreme", "segment_distance",
+__all__ = ["LIMBS", "OPTIMIZERS", "ROTATION_SLICES", "FrameResult", "Limb", "Tracker",
+           "TrackerSettings", "TrajectorySmoother", "end_extent", "extrapolate_pose",
+           "hull_target", "joint_array", "limb_alternatives", "limb_reach", "limb_voxel_count",
+           "limbs_in_contact", "make_optimizer", "mean_pose", "nearest_rotation_vector",
+           "proposal_count_limit", "reach_with_extreme", "rotation_step", "segment_distance",
            "smooth_trajectory", "two_link_ik", "unexplained_voxels", "voxel_clusters"]
