@@ -1,7 +1,7 @@
 """Tracking benchmarks: joint error per built-in motion at 4 and 8 cameras, and on CMU clips.
 
-Every take is synthesised (320x240, seed 0, cached under
-``$HULLTRACK_EXPERIMENTS``) and run through the one-process pipeline with the
+Every take is synthesised (640x480 by default, DESIGN section 6's image size; seed 0;
+cached under ``$HULLTRACK_EXPERIMENTS``) and run through the one-process pipeline with the
 default settings (SMD, stochastic sampling, colour on, shape refinement on);
 per take the limb-joint error (mean, median, p95, max over the 12 limb joints
 and the tracked frames; with several seeds the mean over the seeds, but the
@@ -16,7 +16,7 @@ Usage::
 
     NUMBA_NUM_THREADS=1 python tools/experiments/benchmarks.py [--frames 120] [--cameras 4,8]
         [--motions turn,kick,...] [--bvh 02_01,05_06] [--seeds 1] [--set '{"hull_proposals": true}']
-        [--passes 2]
+        [--passes 2] [--size 320x240]
 
 ``--passes 2`` scores the second of two passes (``hulltrack track --passes 2``).
 
@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bvh", default="02_01,131_03,cc_006_10,01_01,05_06")
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--set", default="{}", help="TrackerSettings overrides, JSON")
+    parser.add_argument("--size", default="640x480",
+                        help="image size of the synthesised takes (DESIGN section 6: 640x480)")
     parser.add_argument("--passes", type=int, choices=(1, 2), default=1,
                         help="2: the second of two passes (the legs' split learnt)")
     args = parser.parse_args(argv)
@@ -66,15 +68,17 @@ def main(argv: list[str] | None = None) -> int:
                                                      str(args.bvh_frames))))
             else:
                 print(f"(skipping {clip}: {path} not found)")
-    print(f"320x240, {args.frames} frames per motion ({args.bvh_frames} per clip), "
+    print(f"{args.size}, {args.frames} frames per motion ({args.bvh_frames} per clip), "
           f"{args.seeds} seed(s), settings: defaults {args.set}, {args.passes} pass(es)\n")
     print("| take | cameras | mean (mm) | median (mm) | p95 (mm) | max (mm) | lost frames "
           "| track ms (median) | seeds > 150 mm |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, n, synth_args in jobs:
         tag = name.replace(" ", "_")
-        take = synth(f"bench_{tag}_{n}cam_{synth_args[-1]}", *synth_args, "--cameras", str(n),
-                     "--size", "320x240")
+        # Takes of other sizes are cached beside the 320x240 ones of earlier sessions.
+        size = "" if args.size == "320x240" else f"_{args.size}"
+        take = synth(f"bench_{tag}_{n}cam_{synth_args[-1]}{size}", *synth_args, "--cameras",
+                     str(n), "--size", args.size)
         rows = [run_take(take, seed=seed, passes=args.passes, **overrides).summary()
                 for seed in range(args.seeds)]
         s = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
