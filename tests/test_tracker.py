@@ -332,6 +332,27 @@ def test_all_parts_stage_keeps_a_static_subject(model: BodyModel) -> None:
     assert np.linalg.norm(tracker.current[:3] - truth[:3]) < 0.012
 
 
+@pytest.mark.parametrize("ratio", [None, 1.5])
+def test_an_all_parts_stage_that_makes_the_fit_worse_is_dropped(model: BodyModel,
+                                                                 ratio: float | None) -> None:
+    # A third stage whose torso steps overshoot (5 times the default's) throws the body
+    # off a perfect hull; with the revert the frame keeps the limb stage's fit.
+    truth = sk.spread_arms_params((0.1, -0.1, 0.4))
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    settings = TrackerSettings(final_torso_scale=5.0, lead_iterations=0,
+                               final_revert_ratio=ratio)
+    tracker = Tracker(model, truth, settings, rng=np.random.default_rng(0))
+    r = tracker.track(1, voxels, VOXEL)
+    if ratio is None:
+        assert r.lost and r.cost > 0.08          # measured 93-112 mm over seeds 0-2
+    else:
+        error = np.linalg.norm(model.joint_array(r.params)[LIMB_INDEX]
+                               - model.joint_array(truth)[LIMB_INDEX], axis=1)
+        assert not r.lost and error.mean() < 0.01    # measured 3.6-5.6 mm
+    with pytest.raises(ValueError, match="final_revert_ratio"):
+        TrackerSettings(final_revert_ratio=0.9)
+
+
 def test_final_stage_scales_the_torso_steps_by_the_quotas() -> None:
     scale = final_step_scale(TrackerSettings(final_torso_scale=None))
     total = sum(DEFAULT_QUOTAS.values())

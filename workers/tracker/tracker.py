@@ -33,7 +33,9 @@ One frame (paper Fig. 9 and section 4.4)
    by ``final_torso_scale``. The torso stage alone leaves the torso's height
    and heading nearly free (a vertical tube), and the limb stage cannot move
    the torso, so without this stage the whole body drifts upwards (static
-   spread pose, 8 cameras, true model: +25 mm in z) and lags in turns.
+   spread pose, 8 cameras, true model: +25 mm in z) and lags in turns. Its
+   result is dropped for the limb stage's when it costs ``final_revert_ratio``
+   (1.5) times more on the frame's check sample.
    Convergence (SMD): every step below 0.3 mm and 2 mrad for two consecutive
    iterations (:class:`~workers.tracker.smd.SMDSettings`); LM: an accepted step
    below those, or the damping beyond 1e6.
@@ -167,6 +169,12 @@ class TrackerSettings:
         whole-body cost rules out (docs/tracker.md). Not after a lost frame.
     final_iterations : int
         Cap of an optional third stage over all 24 DOF and every part (0: none).
+    final_revert_ratio : float or None
+        The third stage's result is dropped for the limb stage's when it costs more
+        than this times as much on the frame's check sample (the same vertices the
+        lost check uses, so no extra draw): with both arms raised the stage has leant
+        the torso 0.4 rad in one frame and lost it (the built-in ``arm_raise``,
+        docs/tracker.md, "Session 13"). None: always kept.
     final_torso_scale : float or None
         Step-size factor of the torso's 6 parameters in the third stage (SMD).
         The gradient is a sum over the samples, and the whole-body sample
@@ -420,6 +428,7 @@ class TrackerSettings:
     limb_iterations: int = 25
     final_iterations: int = 20
     final_torso_scale: float | None = 0.5
+    final_revert_ratio: float | None = 1.5
     surface_offset: float = 0.5
     inside_weight: float = 1.0
     prediction_damping: float = 0.5
@@ -517,6 +526,9 @@ class TrackerSettings:
         unknown_parts = set(self.torso_parts) - set(ALL_PARTS)
         if not self.torso_parts or unknown_parts:
             raise ValueError(f"torso_parts: unknown or no body parts {sorted(unknown_parts)}")
+        if self.final_revert_ratio is not None and not self.final_revert_ratio >= 1.0:
+            raise ValueError(f"final_revert_ratio must be at least 1 or None, "
+                             f"got {self.final_revert_ratio}")
         if self.final_torso_scale is not None and not self.final_torso_scale > 0.0:
             raise ValueError(f"final_torso_scale must be positive, got {self.final_torso_scale}")
         if not (math.isfinite(self.surface_offset) and self.surface_offset >= 0.0):
@@ -1614,12 +1626,16 @@ class Tracker:
                                         self.sampler, self.rng, scale * s.limb_iterations)
         iterations += torso.iterations + limbs.iterations
         params = limbs.params
+        check_ids = self._check_sampler.draw(self._check_rng, ALL_PARTS)
         if s.final_iterations:
             final = self.all_parts_optimizer.minimise(objective, params, ALL_FREE, ALL_PARTS,
                                                       self.sampler, self.rng,
                                                       s.final_iterations)
-            params, limbs = final.params, final
             iterations += final.iterations
+            if s.final_revert_ratio is None or (
+                    objective.evaluate(final.params, check_ids).cost
+                    <= s.final_revert_ratio * objective.evaluate(params, check_ids).cost):
+                params, limbs = final.params, final
         if s.limb_retry:
             params, extra = self.retry_limbs(objective, params)
             iterations += extra
@@ -1637,7 +1653,7 @@ class Tracker:
         if s.heading_search_turns and not self.lost_run and cameras is not None:
             params, extra = self.search_heading(objective, voxels, voxel_size, params, cameras)
             iterations += extra
-        check = objective.evaluate(params, self._check_sampler.draw(self._check_rng, ALL_PARTS))
+        check = objective.evaluate(params, check_ids)
         if check.cost > s.lost_cost or check.coverage < s.lost_coverage:
             self.lost_run += 1
             ms = (time.perf_counter() - t0) * 1e3
