@@ -1320,8 +1320,9 @@ def mean_pose(poses: Any, centre: int) -> F64:
     raised over the head) the fit's vectors of neighbouring frames can lie far apart
     while their rotations (and the joints) do not -- the straight arm's twist is not seen,
     and a vector leaves the [0, pi] ball -- and the numbers' mean is then a rotation none
-    of the frames had (the built-in ``arm_raise`` at 640x480: a wrist 0.5 m off in the smoothed
-    output, 13-19 mm in the frames averaged).
+    of the frames had (the built-in ``arm_raise`` at 640x480: a wrist 0.43-0.54 m off in
+    the smoothed output, where four of the five frames averaged had been fitted 12-19 mm
+    off).
 
     Parameters
     ----------
