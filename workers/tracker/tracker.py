@@ -207,8 +207,9 @@ class TrackerSettings:
         angular velocity) measured as good as 0.9 or better (docs/tracker.md,
         "Session 12").
     spin_rate : float
-        Radians per frame a torso rotation component must change by, every frame of
-        the run, to count as a spin.
+        Radians per frame a torso rotation component (of its step in the world's axes,
+        :func:`rotation_step`) must change by, every frame of the run, to count as a
+        spin.
     spin_frames : int
         Consecutive frame-to-frame changes that make a spin.
     max_distance : float
