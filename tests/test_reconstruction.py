@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,14 @@ from workers.reconstruction import (
     surface_mask,
 )
 from workers.reconstruction.hull import bits_dtype, projection_occupancy
-from workers.reconstruction.lut import MAX_HALF_WIDTH, build_camera_lut, lut_key
+from workers.reconstruction.lut import (
+    DEFAULT_CACHE_LIMIT_MB,
+    MAX_HALF_WIDTH,
+    build_camera_lut,
+    cache_limit_bytes,
+    lut_key,
+    prune_cache,
+)
 from workers.reconstruction.phantom import PhantomRenderer, sphere, walking_phantom
 
 # -- fixtures -------------------------------------------------------------------------------
@@ -226,6 +234,49 @@ def test_lut_cache_round_trip_key_and_corrupt_file(tmp_path: Path,
     assert not third.from_cache and "rebuilding" in caplog.text
     assert np.array_equal(third.cameras[1].indices, first.cameras[1].indices)
     assert build_rig_lut(rig, grid, "cross", cache_dir=tmp_path).from_cache
+
+
+def test_lut_cache_is_bounded_least_recently_used_first(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
+    grid = small_grid(10)
+    rigs = [small_rig(2, seed=s) for s in range(3)]
+    first = build_rig_lut(rigs[0], grid, "cross", cache_dir=tmp_path)
+    size = (tmp_path / f"{first.key}.npz").stat().st_size
+    # Room for two files and a half: the third write must evict exactly one.
+    monkeypatch.setenv("HULLTRACK_CACHE_MAX_MB", str(2.5 * size / 2**20))
+    second = build_rig_lut(rigs[1], grid, "cross", cache_dir=tmp_path)
+    for age, lut in ((200, first), (100, second)):  # the first is the older
+        path = tmp_path / f"{lut.key}.npz"
+        os.utime(path, (path.stat().st_atime - age,) * 2)
+    # A hit refreshes the first, so the second is now the least recently used.
+    assert build_rig_lut(rigs[0], grid, "cross", cache_dir=tmp_path).from_cache
+    third = build_rig_lut(rigs[2], grid, "cross", cache_dir=tmp_path)
+    names = {f.name for f in tmp_path.glob("*.npz")}
+    assert names == {f"{first.key}.npz", f"{third.key}.npz"}
+    # A bound below one file keeps only the file just written.
+    monkeypatch.setenv("HULLTRACK_CACHE_MAX_MB", "0")
+    again = build_rig_lut(rigs[1], grid, "cross", cache_dir=tmp_path)
+    assert {f.name for f in tmp_path.glob("*.npz")} == {f"{again.key}.npz"}
+    # A malformed bound warns and falls back to the default; nothing is removed.
+    monkeypatch.setenv("HULLTRACK_CACHE_MAX_MB", "lots")
+    with caplog.at_level(logging.WARNING):
+        assert cache_limit_bytes() == DEFAULT_CACHE_LIMIT_MB * 2**20
+        build_rig_lut(rigs[0], grid, "cross", cache_dir=tmp_path)
+    assert "HULLTRACK_CACHE_MAX_MB" in caplog.text
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+
+
+def test_prune_cache_skips_the_kept_file_and_other_names(tmp_path: Path) -> None:
+    files = [tmp_path / f"{i}.npz" for i in range(3)]
+    for i, f in enumerate(files):
+        f.write_bytes(b"x" * 100)
+        os.utime(f, (1000.0 + i, 1000.0 + i))
+    (tmp_path / "notes.txt").write_bytes(b"y" * 1000)  # not a table: never counted or removed
+    removed = prune_cache(tmp_path, 200, keep=files[0])
+    assert removed == [files[1]]
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["0.npz", "2.npz", "notes.txt"]
+    assert prune_cache(tmp_path, 1000) == []
 
 
 def test_bits_dtype_by_camera_count() -> None:

@@ -29,6 +29,10 @@ voxels of pixel ``p = y * W + x`` being ``indices[indptr[p]:indptr[p + 1]]``, in
 ascending flat order. Tables are built once per rig, grid and footprint and
 cached on disk (``$HULLTRACK_CACHE/lut`` or ``~/.cache/hulltrack/lut``), keyed by a
 hash of all three; a cache file that cannot be read is rebuilt with a warning.
+The folder is bounded: after each write the least recently used files are
+removed until it holds at most ``$HULLTRACK_CACHE_MAX_MB`` megabytes (default
+:data:`DEFAULT_CACHE_LIMIT_MB`), the file just written always kept -- a bench
+or a lab that tries many rigs would otherwise fill the disk at 10-100 MB a rig.
 """
 
 from __future__ import annotations
@@ -55,6 +59,9 @@ log = logging.getLogger(__name__)
 
 #: Bumped whenever the table layout or its semantics change, so old cache files are ignored.
 LUT_VERSION = 1
+
+#: Default bound on the cache folder (megabytes); ``$HULLTRACK_CACHE_MAX_MB`` overrides it.
+DEFAULT_CACHE_LIMIT_MB = 2048
 
 #: Largest half-width (pixels) of a ``scaled`` footprint; keeps per-camera counts in uint8.
 MAX_HALF_WIDTH = 7.0
@@ -357,6 +364,65 @@ def default_cache_dir() -> Path:
     return base / "lut"
 
 
+def cache_limit_bytes() -> int:
+    """The cache folder's bound in bytes: ``$HULLTRACK_CACHE_MAX_MB`` or the default.
+
+    A malformed value (not a number >= 0) is reported with a warning and the
+    default used: a cache setting must never stop a capture.
+    """
+    raw = os.environ.get("HULLTRACK_CACHE_MAX_MB", "").strip()
+    default = DEFAULT_CACHE_LIMIT_MB * 2**20
+    if not raw:
+        return default
+    try:
+        mb = float(raw)
+    except ValueError:
+        mb = -1.0
+    if not (0.0 <= mb < float("inf")):
+        log.warning("HULLTRACK_CACHE_MAX_MB=%r is not a number of megabytes >= 0; using %d",
+                    raw, DEFAULT_CACHE_LIMIT_MB)
+        return default
+    return int(mb * 2**20)
+
+
+def prune_cache(cache_dir: str | Path, max_bytes: int, keep: Path | None = None) -> list[Path]:
+    """Remove the least recently used table files until ``cache_dir`` holds ``max_bytes``.
+
+    Recency is a file's modification time, which a cache hit refreshes. ``keep``
+    is never removed, even when it alone is over the bound. Files that vanish or
+    cannot be removed meanwhile (another process pruning) are skipped.
+
+    Returns
+    -------
+    list of Path
+        The files removed, oldest first.
+    """
+    entries: list[tuple[float, int, Path]] = []
+    for f in Path(cache_dir).glob("*.npz"):
+        try:
+            st = f.stat()
+        except OSError:
+            continue
+        entries.append((st.st_mtime, st.st_size, f))
+    total = sum(size for _, size, _ in entries)
+    removed: list[Path] = []
+    for _, size, f in sorted(entries, key=lambda e: (e[0], e[2].name)):
+        if total <= max_bytes:
+            break
+        if keep is not None and f == keep:
+            continue
+        try:
+            f.unlink()
+        except OSError:
+            continue
+        total -= size
+        removed.append(f)
+    if removed:
+        log.info("LUT cache %s: removed %d least recently used file(s) to stay under %.0f MB",
+                 cache_dir, len(removed), max_bytes / 2**20)
+    return removed
+
+
 def build_rig_lut(rig: Rig, grid: VoxelGrid, footprint: Footprint | str = "cross",
                   cache_dir: str | Path | None = None, use_cache: bool = True) -> RigLUT:
     """The tables of every camera of ``rig``, from the disk cache when possible.
@@ -371,12 +437,15 @@ def build_rig_lut(rig: Rig, grid: VoxelGrid, footprint: Footprint | str = "cross
     use_cache : bool
         False builds without reading or writing any cache file.
     """
+    max_bytes = cache_limit_bytes() if use_cache else 0
     fp = Footprint.parse(footprint)
     key = lut_key(rig, grid, fp)
     path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"{key}.npz"
     if use_cache and path.exists():
         try:
             cams = _load(path, rig, grid, fp)
+            with contextlib.suppress(OSError):
+                os.utime(path)  # a hit makes the file the most recently used
             return RigLUT(cams, grid, fp, key, 0.0, True)
         except Exception as exc:  # any unreadable cache file is rebuilt, never trusted
             log.warning("LUT cache %s unreadable (%s); rebuilding", path, exc)
@@ -388,13 +457,17 @@ def build_rig_lut(rig: Rig, grid: VoxelGrid, footprint: Footprint | str = "cross
             _save(path, cams, rig, grid, fp)
         except OSError as exc:
             log.warning("LUT cache %s not written (%s)", path, exc)
+        else:
+            prune_cache(path.parent, max_bytes, keep=path)
     return RigLUT(cams, grid, fp, key, seconds, False)
 
 
 def save_rig_lut(lut: RigLUT, rig: Rig, cache_dir: str | Path | None = None) -> Path:
     """Write ``lut`` (built for ``rig``) to the cache folder; returns the file written."""
+    max_bytes = cache_limit_bytes()
     path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"{lut.key}.npz"
     _save(path, lut.cameras, rig, lut.grid, lut.footprint)
+    prune_cache(path.parent, max_bytes, keep=path)
     return path
 
 
