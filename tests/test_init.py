@@ -31,6 +31,7 @@ from workers.tracker.init import (
     largest_component,
     measure_hull,
     parts_data_cost,
+    planted_feet,
     refit_body,
     refit_legs,
 )
@@ -612,6 +613,62 @@ def _crouch(dims: sk.BodyDimensions, knee: float) -> np.ndarray:
     return q
 
 
+def _standing_crouch(dims: sk.BodyDimensions, knee: float) -> np.ndarray:
+    """:func:`_crouch` with the synthetic subject's lowest point on the floor (z = 0):
+    the model has no ankle, so a crouch tips the feet and the crouch's toes go lower."""
+    q = _crouch(dims, knee)
+    q[2] -= voxelised_synthetic_body(dims, q)[:, 2].min() - VOXEL / 2
+    return q
+
+
+def test_planted_feet_needs_the_floor_layer_under_a_low_foot() -> None:
+    table = dimensions_for_height(1.7)
+    lin = _LinearShape(table, BodyShape.for_dimensions(table))
+    stand = _standing_crouch(table, 0.6)
+    hull = voxelised_synthetic_body(table, stand)
+    assert planted_feet(lin, stand, hull, VOXEL, 0.0) == (True, True)
+    # The left foot lifted 15 cm: its lowest vertex is too high, though the right
+    # foot's floor layer lies near it.
+    lifted = stand.copy()
+    lifted[sk.L_HIP] = stand[sk.L_HIP] * 2.2
+    lifted[sk.L_KNEE] = 1.6
+    hull_lifted = voxelised_synthetic_body(table, lifted)
+    low_left = BodyModel(table).skin(lifted)[lin.foot_ids[0], 2].min()
+    assert low_left > 0.1
+    assert planted_feet(lin, lifted, hull_lifted, VOXEL, 0.0) == (False, True)
+    # A hull whose floor layer is elsewhere: nothing stands on z = 0.
+    assert planted_feet(lin, stand, hull + np.float32(0.3), VOXEL, 0.0) == (False, False)
+    # A low foot without the floor layer under it (the hull cut above the feet).
+    cut = hull[hull[:, 2] > 0.03]
+    assert planted_feet(lin, stand, cut, VOXEL, 0.0) == (False, False)
+
+
+def test_the_refit_stands_planted_feet_on_the_floor() -> None:
+    # The tracker's poses stand 2 cm high (its feet float when the shanks are short):
+    # without the floor rule the soles' pairs, matched to the hull's floor layer half a
+    # voxel up, leave the feet 3-4 mm high and the ankles 30-33 mm off (measured); with
+    # it the lowest vertex is at the floor within 2 mm, the ankles 25-27 mm off and the
+    # short shank lengthens (0.384 -> 0.390 m, the subject's 0.412).
+    table = dimensions_for_height(1.55)
+    dims = replace(table, shank=table.shank * 1.08)
+    truths = [_standing_crouch(dims, 0.8), _standing_crouch(dims, 1.2)]
+    hulls = [voxelised_synthetic_body(dims, p) for p in truths]
+    starts = [p + np.eye(sk.N_PARAMS)[2] * 0.02 for p in truths]
+    shape = BodyShape.for_dimensions(table)
+    fits = {floor: fit_shape_frames(table, shape, starts, hulls, VOXEL, 8, floor=floor)
+            for floor in (None, 0.0)}
+    lowest, ankles = {}, {}
+    ankle_ids = [sk.LIMB_JOINTS.index(j) for j in ("l_ankle", "r_ankle")]
+    for floor, fit in fits.items():
+        model = BodyModel(fit.dims, fit.shape)
+        lowest[floor] = np.array([model.skin(p)[:, 2].min() for p in fit.poses])
+        ankles[floor] = np.array([limb_error(model, p, BodyModel(dims), t)[ankle_ids]
+                                  for p, t in zip(fit.poses, truths, strict=True)])
+    assert np.abs(lowest[0.0]).max() < 0.002 < 0.0025 < lowest[None].min()
+    assert ankles[0.0].max() < ankles[None].min()
+    assert abs(fits[0.0].dims.shank - dims.shank) < abs(fits[None].dims.shank - dims.shank)
+
+
 def test_leg_refit_finds_legs_the_spread_pose_could_not_show() -> None:
     # Legs 8 % longer than the table's at the same stature (the spine shorter), as the
     # CMU subjects: tracked with the table's legs, two crouches show the hips.
@@ -668,7 +725,7 @@ def test_the_live_refit_child_runs_the_legs_refit() -> None:
     table = dimensions_for_height(1.7)
     model = BodyModel(table, resolution=FIT_RESOLUTION)
     poses = [_crouch(table, 1.3)]
-    job = (model, poses, [perfect_hull(model, poses[0])], VOXEL, 0, "legs")
+    job = (model, poses, [perfect_hull(model, poses[0])], VOXEL, 0, "legs", 0.0)
     proc = subprocess.run([sys.executable, "-m", "workers.tracker.refit_child"],
                           input=pickle.dumps(job), capture_output=True, timeout=300, check=True)
     status, (fit, refitted) = pickle.loads(proc.stdout)

@@ -161,6 +161,16 @@ class Initialisation:
     measurements: HullMeasurements
 
 
+def standing_floor(m: HullMeasurements, voxel_size: float) -> float | None:
+    """The world's floor (:data:`FLOOR_Z`, DESIGN: z = 0) when the hull stands on it.
+
+    The hull of ``m`` stands on the floor when its lowest voxels lie within a voxel
+    (``voxel_size``, metres) of it; a hull whose lowest voxels lie elsewhere (a volume
+    that does not reach the floor) gets no floor treatment in the shape fits: None.
+    """
+    return FLOOR_Z if abs(m.floor - FLOOR_Z) <= voxel_size else None
+
+
 def dimensions_for_height(height: float) -> sk.BodyDimensions:
     """Segment lengths (metres) from the stature with :data:`ANTHROPOMETRIC_RATIOS`."""
     if not (0.5 < height < 2.6):
@@ -394,6 +404,18 @@ class _LinearShape:
         self.foot_ids = tuple(np.flatnonzero((self.model.part_of_vertex
                                               == names.index(f"{side}_foot")) & surface)
                               for side in ("l", "r"))
+        self._side_foot_masks = tuple(self.model.part_of_vertex == names.index(f"{side}_foot")
+                                      for side in ("l", "r"))
+
+    def planted_mask(self, planted: tuple[bool, bool]) -> NDArray[np.bool_]:
+        """(V,) the vertices of the feet ``planted`` (left, right) says stand on the floor."""
+        if planted == (True, True):
+            return self.foot_mask
+        mask = np.zeros(self.model.n_vertices, dtype=bool)
+        for side_mask, down in zip(self._side_foot_masks, planted, strict=True):
+            if down:
+                mask |= side_mask
+        return mask
 
     def shape_of(self, theta: F64) -> tuple[sk.BodyDimensions, BodyShape]:
         changes: dict[str, float] = {}
@@ -441,6 +463,12 @@ FLOOR_Z = 0.0
 #: Weight of :func:`fit_shape`'s floor anchor: each foot's lowest model vertex at
 #: the floor, the squared height (metres) times this; 0 turns it off.
 FLOOR_WEIGHT = 0.3
+#: In a frame of :func:`fit_shape_frames`, a foot stands on the floor when its lowest
+#: model vertex lies at most ``PLANTED_HEIGHT`` above it (metres) and hull voxels of the
+#: floor's layer lie within ``PLANTED_RADIUS`` plus a voxel of that vertex horizontally
+#: (:func:`planted_feet`).
+PLANTED_HEIGHT = 0.05
+PLANTED_RADIUS = 0.08
 
 
 def _finger_tips(model: BodyModel) -> tuple[int, int]:
@@ -523,7 +551,8 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
                 p: F64, theta: F64, with_jacobian: bool, anchor: _TipAnchor | None = None,
                 area_weighted: bool = False, hand_weight: float = 1.0,
                 crotch_margin: float | None = None, floor: tuple[float, float] | None = None,
-                vertex_weight: F64 | None = None, shape_jacobian: bool = True
+                vertex_weight: F64 | None = None, shape_jacobian: bool = True,
+                planted: tuple[bool, bool] = (True, True)
                 ) -> tuple[float, F64 | None, F64 | None]:
     """The symmetric hull cost of one frame (see :func:`fit_shape`), without the prior.
 
@@ -536,9 +565,10 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     (metres) weights the pairs whose hull voxel lies between the model's legs and
     more than that far outside its offset surface (possible ghost volume) by
     ``CROTCH_GHOST_WEIGHT``; None: no such rule. ``floor`` = (weight, height) adds
-    the floor anchor (:func:`fit_shape`) and drops the pairs of the model's soles.
-    ``vertex_weight`` (one per vertex of ``lin.model``) scales every pair by its model
-    vertex's weight (0 and 1: the cost of some parts alone). ``shape_jacobian`` False
+    the floor anchor (:func:`fit_shape`) and drops the pairs of the model's soles, for
+    the feet ``planted`` says stand on the floor (left, right). ``vertex_weight`` (one
+    per vertex of ``lin.model``) scales every pair by its model vertex's weight (0 and
+    1: the cost of some parts alone). ``shape_jacobian`` False
     leaves the shape's columns of the Jacobian zero (a pose-only fit: each column costs
     one more skinning of the mesh).
     """
@@ -566,7 +596,7 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
     if floor is not None:
         # The hull ends at the floor (the grid's bottom layer), not half a voxel out:
         # the soles' pairs would lift the feet; the floor anchor stands for them.
-        sole = lin.foot_mask[surface] & (n[:, 2] < -0.5)
+        sole = lin.planted_mask(planted)[surface] & (n[:, 2] < -0.5)
         up_a |= sole[ok_a]
         up_b |= sole[k_b]
     with_anchor = anchor is not None and anchor.weight > 0.0
@@ -614,15 +644,15 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
         cost += anchor.weight * float(tip_res @ tip_res)
     tip_w = np.full(len(tip_ids), anchor.weight if anchor is not None else 0.0)
     if floor is not None:
-        # Each foot's lowest vertex (the true surface: no offset) at the floor.
-        feet = [lin.foot_ids[0][np.argmin(x_all[lin.foot_ids[0], 2])],
-                lin.foot_ids[1][np.argmin(x_all[lin.foot_ids[1], 2])]]
+        # Each planted foot's lowest vertex (the true surface: no offset) at the floor.
+        feet = [ids[np.argmin(x_all[ids, 2])]
+                for ids, down in zip(lin.foot_ids, planted, strict=True) if down]
         heights = x_all[feet, 2] - floor[1]
         cost += floor[0] * float(heights @ heights)
         tip_ids = [*tip_ids, *(int(f) for f in feet)]
-        tip_dirs = np.concatenate([tip_dirs, np.tile([0.0, 0.0, 1.0], (2, 1))])
+        tip_dirs = np.concatenate([tip_dirs, np.tile([0.0, 0.0, 1.0], (len(feet), 1))])
         tip_res = np.concatenate([tip_res, heights])
-        tip_w = np.concatenate([tip_w, [floor[0], floor[0]]])
+        tip_w = np.concatenate([tip_w, np.full(len(feet), floor[0])])
     if not with_jacobian:
         return cost, None, None
     assert jac_pose is not None
@@ -660,6 +690,27 @@ def _data_terms(lin: _LinearShape, surface: Any, hull: F64, hull_tree: Any, offs
 
 
 _State = TypeVar("_State")
+
+
+def planted_feet(lin: _LinearShape, params: F64, hull: F64, voxel_size: float,
+                 floor: float) -> tuple[bool, bool]:
+    """Whether each foot (left, right) of the pose ``params`` (24,) stands on the floor.
+
+    A foot stands when its lowest model vertex lies at most :data:`PLANTED_HEIGHT`
+    above ``floor`` (world z, metres) and the hull ``hull`` (M, 3) has voxels in the
+    floor's layer (centres below ``floor + voxel_size``) within :data:`PLANTED_RADIUS`
+    plus a voxel of it horizontally: the hull's sole is then the floor, not the foot's.
+    """
+    x = lin.vertices(params, np.ones(len(lin.names)))[0]
+    layer = hull[hull[:, 2] < floor + voxel_size, :2]
+    radius = PLANTED_RADIUS + voxel_size
+    down = []
+    for ids in lin.foot_ids:
+        low = x[ids[np.argmin(x[ids, 2])]]
+        near = bool(len(layer)) and bool(
+            np.any(np.einsum("ij,ij->i", layer - low[:2], layer - low[:2]) < radius * radius))
+        down.append(near and float(low[2]) - floor <= PLANTED_HEIGHT)
+    return down[0], down[1]
 
 
 def _damped_gauss_newton(state: _State,
@@ -939,7 +990,8 @@ class FramesFit:
 def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                      hulls: Sequence[Any], voxel_size: float, iterations: int = 10,
                      outside_offset: float | None = None, prior_scale: float = 0.003,
-                     reach_sd: float | None = None, free_shape: bool = True) -> FramesFit:
+                     reach_sd: float | None = None, free_shape: bool = True,
+                     floor: float | None = None) -> FramesFit:
     """Refit the body shape jointly over several frames, each frame's pose refined too.
 
     The spread-arms frame cannot show where the elbow (or the knee) lies along a
@@ -976,6 +1028,11 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
     free_shape : bool
         False: the shape stays that of ``dims`` and ``shape`` and only the poses are
         fitted (:func:`refit_legs` compares whole bodies that way).
+    floor : float, optional
+        World z of the floor the hulls stand on (metres). In each frame, the feet that
+        stand on it at the starting pose (:func:`planted_feet`) get :func:`fit_shape`'s
+        floor treatment: their soles' pairs dropped, their lowest vertex anchored at the
+        floor. None: every pair counts (a volume that does not reach the floor).
 
     Returns
     -------
@@ -1002,6 +1059,11 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
     trees = [cKDTree(c) for c in clouds]
     offset = voxel_size / 2.0 if outside_offset is None else outside_offset
     n_frames, n_pose, n_theta = len(ps), sk.N_PARAMS, len(lin.names)
+    # Decided once, at the starting poses: a foot flickering between the two rules
+    # would make the cost jump between the fit's steps.
+    anchor = (FLOOR_WEIGHT, float(floor)) if floor is not None else None
+    planted = [planted_feet(lin, ps[k], clouds[k], voxel_size, float(floor))
+               if floor is not None else (False, False) for k in range(n_frames)]
     n_all = n_frames * n_pose + n_theta
     dprior = prior_scale / lin.sigma
     # The reach prior is linear in the factors: prior_scale * (c @ (theta - 1)) / reach_sd
@@ -1026,7 +1088,9 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
         G = np.zeros(n_all) if with_jacobian else None
         for k in range(n_frames):
             c, A, g = _data_terms(lin, surface, clouds[k], trees[k], offset, params[k], theta,
-                                  with_jacobian, shape_jacobian=free_shape)
+                                  with_jacobian, shape_jacobian=free_shape,
+                                  floor=anchor if any(planted[k]) else None,
+                                  planted=planted[k])
             cost += c / n_frames
             if H is None or G is None or A is None or g is None:
                 continue
@@ -1076,7 +1140,10 @@ ARM_SPLITS: tuple[float, ...] = (1.0, 1.1, 1.2, 0.9)
 #: before (:func:`refit_body`). Measured on the 8-camera benchmark takes: the subject's
 #: split (CC cc_006_10: x0.9, truth x0.86) gains 3.6 %, a wrong one at most 0.4 %
 #: (1 % took x1.2 on ``knee_bend`` when the splits were fitted with the shape free).
-ARM_SPLIT_MARGIN = 0.02
+#: At 640x480, with the refit's floor rule: cc_006_10's x0.9 gains 3.8 %, and wrong
+#: splits up to 2.0 % (CMU 131_03 x0.9, truth x1.02; 01_01 x1.1 1.8 %, truth x1.03;
+#: 02_01 x0.9 1.0 %, truth x1.05), so 3 %, not the earlier 2 %.
+ARM_SPLIT_MARGIN = 0.03
 
 
 #: The model parts whose data cost chooses :func:`refit_body`'s arm split.
@@ -1118,7 +1185,8 @@ def parts_data_cost(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[A
 
 def _choose_arm_split(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                       hulls: Sequence[Any], voxel_size: float, iterations: int,
-                      splits: Sequence[float], split_margin: float
+                      splits: Sequence[float], split_margin: float,
+                      floor: float | None = None
                       ) -> tuple[float, sk.BodyDimensions, float]:
     """The arm split whose arms fit the hulls best, each split posed with the shape held.
 
@@ -1137,7 +1205,7 @@ def _choose_arm_split(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence
             continue
         start = replace(dims, upper_arm=u, forearm=dims.forearm * rest, hand=dims.hand * rest)
         posed = fit_shape_frames(start, shape, poses, hulls, voxel_size, iterations,
-                                 free_shape=False)
+                                 free_shape=False, floor=floor)
         cost = parts_data_cost(start, shape, posed.poses, hulls, voxel_size, ARM_PARTS)
         if start_cost is None:
             start_cost = posed.start_cost
@@ -1153,7 +1221,7 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                hulls: Sequence[Any], voxel_size: float, start_iterations: int = 4,
                iterations: int = 8, splits: Sequence[float] = ARM_SPLITS,
                reach_sd: float | None = 0.02,
-               split_margin: float = ARM_SPLIT_MARGIN) -> FramesFit:
+               split_margin: float = ARM_SPLIT_MARGIN, floor: float | None = None) -> FramesFit:
     """:func:`fit_shape_frames` from the elbow position the arms' hulls prefer.
 
     Every split of :data:`ARM_SPLITS` (upper-arm factors on ``dims``, the forearm and
@@ -1185,6 +1253,8 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
     split_margin : float
         A later split replaces the best so far only when its arms' data cost is lower
         by this fraction.
+    floor : float, optional
+        The floor under the hulls (:func:`fit_shape_frames`).
 
     Returns
     -------
@@ -1200,14 +1270,15 @@ def refit_body(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
         is not in [0, 1).
     """
     factor, start, start_cost = _choose_arm_split(dims, shape, poses, hulls, voxel_size,
-                                                  start_iterations, splits, split_margin)
+                                                  start_iterations, splits, split_margin,
+                                                  floor)
     # From the tracked poses, not the held-shape ones: where the table's split wins, the
     # lengths come out as the whole body's criterion gave them (a refit that moves them
     # by millimetres changes every later frame; docs/initialisation.md, 3f).
     fit = fit_shape_frames(start, shape, poses, hulls, voxel_size, start_iterations,
-                           reach_sd=reach_sd)
+                           reach_sd=reach_sd, floor=floor)
     final = fit_shape_frames(fit.dims, fit.shape, fit.poses, hulls, voxel_size, iterations,
-                             reach_sd=reach_sd)
+                             reach_sd=reach_sd, floor=floor)
     return replace(final, start_cost=start_cost,
                    factors={**final.factors, "arm_split": factor})
 
@@ -1237,7 +1308,7 @@ def _leg_height(dims: sk.BodyDimensions, params: F64) -> float:
 def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
                hulls: Sequence[Any], voxel_size: float, iterations: int = 8,
                splits: Sequence[float] = LEG_SPLITS,
-               split_margin: float = LEG_SPLIT_MARGIN) -> FramesFit:
+               split_margin: float = LEG_SPLIT_MARGIN, floor: float | None = None) -> FramesFit:
     """The split of the stature between the legs and the spine, chosen over bent frames.
 
     Each split of ``splits`` (thigh and shank times the factor, the spine shorter by the
@@ -1259,6 +1330,8 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
         Leg factors; the first should be 1 (the current legs).
     split_margin : float
         The fraction of the first split's data cost a later one must gain.
+    floor : float, optional
+        The floor under the hulls (:func:`fit_shape_frames`).
 
     Returns
     -------
@@ -1293,7 +1366,7 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
             q[2] += (factor - 1.0) * height  # the feet stay on the floor
             lifted.append(q)
         fit = fit_shape_frames(start, shape, lifted, hulls, voxel_size, iterations,
-                               free_shape=False)
+                               free_shape=False, floor=floor)
         fit = replace(fit, factors={"legs": float(factor)})
         if base is None:
             base = fit
@@ -1308,7 +1381,7 @@ def refit_legs(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[Any],
 
 #: The several-frame refits by :class:`~workers.tracker.pipeline.FrameTracker`'s mode
 #: (``"full"``: every length and girth, ``"legs"``: the legs' split); each is called as
-#: ``REFITS[mode](dims, shape, poses, hulls, voxel_size)``.
+#: ``REFITS[mode](dims, shape, poses, hulls, voxel_size, floor=floor)``.
 REFITS: dict[str, Callable[..., FramesFit]] = {"full": refit_body, "legs": refit_legs}
 
 
@@ -1383,9 +1456,7 @@ def initialise(voxels: Any, voxel_size: float, rng: np.random.Generator,
         objective = Objective(body, voxels, voxel_size, max_distance)
         return Initialisation(body, params, _check_cost(body, params, objective), m)
     if shape:
-        # The world's floor where the hull stands on it (DESIGN: z = 0); a hull whose
-        # lowest voxels lie elsewhere (a volume not on the floor) gets no anchor.
-        floor = FLOOR_Z if abs(m.floor - FLOOR_Z) <= voxel_size else None
+        floor = standing_floor(m, voxel_size)
         fit = fit_body(dims, candidates, voxels, voxel_size, floor=floor)
         model = BodyModel(fit.dims, fit.shape)
         objective = Objective(model, voxels, voxel_size, max_distance)
@@ -1434,7 +1505,9 @@ __all__ = [
     "largest_component",
     "measure_hull",
     "parts_data_cost",
+    "planted_feet",
     "refine",
     "refit_body",
     "refit_legs",
+    "standing_floor",
 ]

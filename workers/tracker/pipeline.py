@@ -73,6 +73,7 @@ from workers.tracker.init import (
     initialise,
     measure_hull,
     refine,
+    standing_floor,
 )
 from workers.tracker.model import BodyModel
 from workers.tracker.objective import Objective
@@ -600,18 +601,23 @@ class FrameTracker:
         try:
             assert self.refit_kind is not None
             fit = REFITS[self.refit_kind](model.dims, model.shape, poses, hulls,
-                                          self.voxel_size)
+                                          self.voxel_size, floor=self._refit_floor())
             output = (fit, model.with_shape(fit.dims, fit.shape))
         except Exception as exc:  # raised by _collect_refit, as the live path's
             output = exc
         self.refit_seconds = time.perf_counter() - self._refit_started
         self._refit_output = output
 
+    def _refit_floor(self) -> float | None:
+        """The floor the refit's hulls stand on: the initialisation hull's, if it stood."""
+        assert self.initialisation is not None
+        return standing_floor(self.initialisation.measurements, self.voxel_size)
+
     def _start_refit_child(self, model: BodyModel, poses: list[np.ndarray],
                            hulls: list[np.ndarray]) -> None:
         """The live refit in :mod:`workers.tracker.refit_child`; a thread waits for it."""
-        job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE, self.refit_kind),
-                           protocol=pickle.HIGHEST_PROTOCOL)
+        job = pickle.dumps((model, poses, hulls, self.voxel_size, REFIT_NICE, self.refit_kind,
+                            self._refit_floor()), protocol=pickle.HIGHEST_PROTOCOL)
         # The child imports this package from where the parent did, installed or not.
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])
