@@ -437,7 +437,6 @@ def build_rig_lut(rig: Rig, grid: VoxelGrid, footprint: Footprint | str = "cross
     use_cache : bool
         False builds without reading or writing any cache file.
     """
-    max_bytes = cache_limit_bytes() if use_cache else 0
     fp = Footprint.parse(footprint)
     key = lut_key(rig, grid, fp)
     path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"{key}.npz"
@@ -458,16 +457,15 @@ def build_rig_lut(rig: Rig, grid: VoxelGrid, footprint: Footprint | str = "cross
         except OSError as exc:
             log.warning("LUT cache %s not written (%s)", path, exc)
         else:
-            prune_cache(path.parent, max_bytes, keep=path)
+            prune_cache(path.parent, cache_limit_bytes(), keep=path)
     return RigLUT(cams, grid, fp, key, seconds, False)
 
 
 def save_rig_lut(lut: RigLUT, rig: Rig, cache_dir: str | Path | None = None) -> Path:
     """Write ``lut`` (built for ``rig``) to the cache folder; returns the file written."""
-    max_bytes = cache_limit_bytes()
     path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"{lut.key}.npz"
     _save(path, lut.cameras, rig, lut.grid, lut.footprint)
-    prune_cache(path.parent, max_bytes, keep=path)
+    prune_cache(path.parent, cache_limit_bytes(), keep=path)
     return path
 
 

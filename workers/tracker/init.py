@@ -398,19 +398,14 @@ class _LinearShape:
         names = self.model.part_names
         self.hand_mask = np.isin(self.model.part_of_vertex,
                                  [names.index("l_hand"), names.index("r_hand")])
-        self.foot_mask = np.isin(self.model.part_of_vertex,
-                                 [names.index("l_foot"), names.index("r_foot")])
-        surface = self.model.surface_mask
-        self.foot_ids = tuple(np.flatnonzero((self.model.part_of_vertex
-                                              == names.index(f"{side}_foot")) & surface)
-                              for side in ("l", "r"))
         self._side_foot_masks = tuple(self.model.part_of_vertex == names.index(f"{side}_foot")
                                       for side in ("l", "r"))
+        self.foot_mask = self._side_foot_masks[0] | self._side_foot_masks[1]
+        surface = self.model.surface_mask
+        self.foot_ids = tuple(np.flatnonzero(side & surface) for side in self._side_foot_masks)
 
     def planted_mask(self, planted: tuple[bool, bool]) -> NDArray[np.bool_]:
         """(V,) the vertices of the feet ``planted`` (left, right) says stand on the floor."""
-        if planted == (True, True):
-            return self.foot_mask
         mask = np.zeros(self.model.n_vertices, dtype=bool)
         for side_mask, down in zip(self._side_foot_masks, planted, strict=True):
             if down:
@@ -1061,7 +1056,7 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
     n_frames, n_pose, n_theta = len(ps), sk.N_PARAMS, len(lin.names)
     # Decided once, at the starting poses: a foot flickering between the two rules
     # would make the cost jump between the fit's steps.
-    anchor = (FLOOR_WEIGHT, float(floor)) if floor is not None else None
+    floor_anchor = (FLOOR_WEIGHT, float(floor)) if floor is not None else None
     planted = [planted_feet(lin, ps[k], clouds[k], voxel_size, float(floor))
                if floor is not None else (False, False) for k in range(n_frames)]
     n_all = n_frames * n_pose + n_theta
@@ -1089,7 +1084,7 @@ def fit_shape_frames(dims: sk.BodyDimensions, shape: BodyShape, poses: Sequence[
         for k in range(n_frames):
             c, A, g = _data_terms(lin, surface, clouds[k], trees[k], offset, params[k], theta,
                                   with_jacobian, shape_jacobian=free_shape,
-                                  floor=anchor if any(planted[k]) else None,
+                                  floor=floor_anchor if any(planted[k]) else None,
                                   planted=planted[k])
             cost += c / n_frames
             if H is None or G is None or A is None or g is None:
