@@ -172,7 +172,7 @@ def gap_records(previous: dict[str, Any] | None, record: dict[str, Any],
     """
     first = int(previous["frame"]) + 1 if previous is not None else 0
     base = previous if previous is not None else record
-    out = []
+    out: list[dict[str, Any]] = []
     for frame in range(first, int(record["frame"])):
         out.append({**base, "frame": frame, "time": frame / fps, "t_ns": 0,
                     "published_ns": time.time_ns(), "cost": None, "iterations": 0, "ms": {},

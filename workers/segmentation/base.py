@@ -86,7 +86,7 @@ def _remove_small_blobs(plane: np.ndarray, min_area: int) -> None:
     small = stats[:, cv2.CC_STAT_AREA] < min_area
     small[0] = False
     if count > 1 and small.any():
-        plane[small[labels]] = 0
+        plane[small[np.asarray(labels)]] = 0
 
 
 class Segmenter(ABC):

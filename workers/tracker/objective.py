@@ -245,8 +245,8 @@ class Objective:
         dist = np.empty(n)
         rows = np.empty((n, N_PARAMS))
         gradient = np.empty(N_PARAMS)
-        args = (p, ids, *self.kernel_arguments(), np.ones(n), points, jac, index, dist, rows,
-                gradient)
+        args: tuple[Any, ...] = (p, ids, *self.kernel_arguments(), np.ones(n), points, jac,
+                                 index, dist, rows, gradient)
         status, cost = _objective_kernels.evaluate_sample(*args)
         self.raise_for_status(status, ids)
         return Evaluation(float(cost), gradient, rows, dist, index, ids, points)

@@ -56,7 +56,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -325,7 +325,8 @@ class SMD:
             raise ValueError(f"no samples on the parts {parts}")
         costs = np.empty(max_iterations)
         last_ids = np.empty(plan_lo.size, dtype=np.int64)
-        args = (p, freef, plan_ids, plan_lo, plan_width, rng, max_iterations, self._a0,
+        args: tuple[Any, ...] = (
+                p, freef, plan_ids, plan_lo, plan_width, rng, max_iterations, self._a0,
                 self._mu, self._a_max, self._clip, self._max_change is not None,
                 self._rotation, self._limits, FEASIBILITY_TOLERANCE, s.step_tolerance[0],
                 s.step_tolerance[1], s.patience, s.min_iterations, s.average_last,
