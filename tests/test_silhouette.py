@@ -295,6 +295,32 @@ def test_tracker_warm_up_draws_silhouettes(monkeypatch: pytest.MonkeyPatch) -> N
     assert drawn and set(drawn) == {4}
 
 
+def test_tracker_warm_up_runs_the_arm_cluster_trigger(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The cluster trigger runs on rigs of 6 cameras or more only, which the warm-up's
+    # tracking does not use: it is called on its own, when it is on.
+    from dataclasses import replace
+
+    from workers.tracker import tracker as tracker_module
+    from workers.tracker.pipeline import PipelineSettings
+    from workers.tracker.process import warm_up
+
+    sizes: list[dict[str, int]] = []
+    original = tracker_module.Tracker.arm_clusters
+
+    def spy(self: Any, *args: Any, **kwargs: Any) -> dict[str, int]:
+        sizes.append(original(self, *args, **kwargs))
+        return sizes[-1]
+
+    monkeypatch.setattr(tracker_module.Tracker, "arm_clusters", spy)
+    warm_up(PipelineSettings(), VOXEL)
+    # The warm-up's hull is the model's own: nothing unexplained.
+    assert sizes == [{"l_arm": 0, "r_arm": 0}]
+    off = PipelineSettings()
+    off = replace(off, tracker=replace(off.tracker, arm_search_cluster_fraction=None))
+    warm_up(off, VOXEL)
+    assert len(sizes) == 1
+
+
 def test_spread_cameras_pick_the_most_different_directions() -> None:
     eight = ring(8)
     # Every other camera of a ring of 8 is the most spread set of 4 (any such set is).

@@ -1120,6 +1120,51 @@ def test_arm_search_recovers_an_arm_in_the_wrong_basin(model: BodyModel) -> None
             TrackerSettings(**bad)
 
 
+def test_arm_search_cluster_trigger_fires_on_an_unexplained_forearm(model: BodyModel) -> None:
+    # cc_006_10's 8-camera failure: the elbow opened faster than the fit followed; the
+    # folded fit still lies on voxels, so its cost hardly rises, but the opened forearm's
+    # voxels are left unexplained beside it.
+    arm = next(limb for limb in LIMBS if limb.name == "l_arm")
+    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
+    truth[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_x(-0.6))
+    truth[arm.hinge] = 0.3
+    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    folded = truth.copy()
+    folded[arm.hinge] = 1.9
+    wrist = sk.ALL_JOINTS.index("l_wrist")
+    true_joints = model.joint_array(truth)
+    assert np.linalg.norm(model.joint_array(folded)[wrist] - true_joints[wrist]) > 0.3
+    probe = Tracker(model, truth, TrackerSettings(), rng=np.random.default_rng(0))
+    own = probe.limb_voxels(arm, VOXEL)
+    # The truth leaves no cluster by the arm; the folded fit leaves its forearm.
+    other = next(limb for limb in LIMBS if limb.name == "r_arm")
+    assert max(probe.arm_clusters(voxels, VOXEL, truth, [arm, other]).values()) < 0.1 * own
+    sizes = probe.arm_clusters(voxels, VOXEL, folded, [arm, other])
+    assert sizes["l_arm"] > 0.26 * own and sizes["r_arm"] < 0.1 * own
+    assert probe.arm_clusters(voxels, VOXEL, folded, [arm]) == {"l_arm": sizes["l_arm"]}
+    with pytest.raises(ValueError, match="takes arms"):
+        probe.arm_clusters(voxels, VOXEL, truth, [LIMBS[2]])
+    # The cost trigger is held off (a ratio no jump reaches); the cluster trigger alone
+    # decides, on rigs of arm_search_cluster_min_cameras only.
+    for cameras, fraction, searched in ((_ring(8), 0.26, True), (_ring(4), 0.26, False),
+                                        (_ring(8), None, False)):
+        tracker = Tracker(model, folded,
+                          TrackerSettings(arm_search_ratio=50.0,
+                                          arm_search_cluster_fraction=fraction),
+                          rng=np.random.default_rng(0))
+        fixed, _ = tracker.search_arms(tracker.objective(voxels, VOXEL), voxels, VOXEL, folded,
+                                       cameras)
+        # Only the folded arm: the right one fits and leaves no cluster.
+        assert tracker.cluster_searches == tracker.searches_tried == int(searched)
+        error = float(np.linalg.norm(model.joint_array(fixed)[wrist] - true_joints[wrist]))
+        assert (error < 0.07) if searched else (fixed is folded)
+    for bad in ({"arm_search_cluster_fraction": 0.0},
+                {"arm_search_cluster_fraction": float("inf")},
+                {"arm_search_cluster_min_cameras": -1}):
+        with pytest.raises(ValueError, match="arm_search_cluster"):
+            TrackerSettings(**bad)
+
+
 def test_heading_search_turns_a_torso_left_behind(model: BodyModel) -> None:
     # cc_006_10's 4-camera failure: the torso's heading 0.5 rad behind a turn, the hips'
     # axial rotations making up for it so that the legs still lie on their voxels.

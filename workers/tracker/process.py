@@ -95,6 +95,10 @@ def warm_up(settings: PipelineSettings, voxel_size: float, rig: Rig | None = Non
     cameras = list(rig.values())[:4] if rig is not None else None
     for frame in range(2):
         tracker.track(frame, voxels, voxel_size, cameras=cameras)
+    if settings.tracker.arm_search_cluster_fraction is not None:
+        # The arm search's cluster trigger runs on larger rigs only, which the four
+        # cameras above are not; its kernels are the hull proposals'.
+        tracker.arm_clusters(voxels, voxel_size, params, LIMBS[:2])
 
 
 def log_refit(stream: FrameTracker) -> None:

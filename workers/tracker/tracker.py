@@ -369,6 +369,22 @@ class TrackerSettings:
         always. Default 1.3: searched on every frame, both arms, the search repaired
         and broke 4-camera arms alike; on the frames where an arm's cost jumps it
         repairs more than it breaks (docs/tracker.md, "Session 8").
+    arm_search_cluster_fraction : float, optional
+        Second trigger of the arm search (None: off): an arm whose check cost stays
+        within ``arm_search_ratio`` of its level is searched anyway when the largest
+        cluster of hull voxels the posed model leaves unexplained, on the arm's side
+        of the body and within its reach (:func:`hull_target`), holds at least this
+        fraction of the voxels the arm's own surface occupies
+        (:func:`limb_voxel_count`). A forearm opening faster than the fit follows
+        leaves its new position unexplained while the folded fit still lies on
+        voxels (CMU-type clip cc_006_10 with 8 cameras: 27-31 % of the arm's
+        voxels at the failing frames, at most 23 % on the frames before). Default
+        0.26, on rigs of ``arm_search_cluster_min_cameras`` only.
+    arm_search_cluster_min_cameras : int
+        The cluster trigger runs on hulls of at least this many cameras (default 6):
+        a 4-camera hull's ghost volume makes such clusters on most frames, and the
+        searches then cost 1.5-3 times the frame's budget (docs/tracker.md,
+        "Session 15").
     arm_twist_acceptance : {"silhouette", "hull"}
         How a twisted start's refit is judged. ``"silhouette"`` (default): by the
         pixels where the drawn model and the hull's projection disagree
@@ -480,6 +496,8 @@ class TrackerSettings:
     arm_search_refits: int = 2
     arm_search_cost_slack: float = 1.0
     arm_search_ratio: float | None = 1.3
+    arm_search_cluster_fraction: float | None = 0.26
+    arm_search_cluster_min_cameras: int = 6
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
     silhouette_max_cameras: int = 16
@@ -583,6 +601,13 @@ class TrackerSettings:
                              f"cost_slack={self.arm_search_cost_slack}, "
                              f"ratio={self.arm_search_ratio}, "
                              f"swivels={self.arm_search_swivels}")
+        if ((self.arm_search_cluster_fraction is not None
+             and not 0.0 < self.arm_search_cluster_fraction < math.inf)
+                or self.arm_search_cluster_min_cameras < 0):
+            raise ValueError(f"arm_search_cluster_fraction must be positive and finite (or "
+                             f"None: off) and arm_search_cluster_min_cameras >= 0; got "
+                             f"{self.arm_search_cluster_fraction}, "
+                             f"{self.arm_search_cluster_min_cameras}")
         if self.arm_twist_acceptance not in ("silhouette", "hull"):
             raise ValueError(f"arm_twist_acceptance must be 'silhouette' or 'hull', "
                              f"got {self.arm_twist_acceptance!r}")
@@ -1509,6 +1534,8 @@ class Tracker:
         # Consecutive frames each arm's elbow has been bent (``arm_twist_flexion``).
         self._bent_frames: dict[str, int] = {}
         self.searches_tried = 0
+        #: Arm searches started by the cluster trigger (``arm_search_cluster_fraction``).
+        self.cluster_searches = 0
         # Running level (metres) of each arm's check cost, the arm search's trigger.
         self._arm_level: dict[str, float] = {}
         self.searches_accepted = 0
@@ -2120,16 +2147,31 @@ class Tracker:
         period = s.arm_search_every
         iterations = 0
         v: F64 | None = None
+        cluster_fraction = (s.arm_search_cluster_fraction
+                            if len(cameras) >= s.arm_search_cluster_min_cameras else None)
+        fit_costs: dict[str, float] = {}
+        quiet: list[Limb] = []          # due arms whose cost stays near its level
         for k, limb in enumerate(LIMBS[:2]):
             if (self._tracked_frames + k * (period // 2)) % period:
                 continue
-            fit_cost = self.limb_cost(objective, params, limb)
+            fit_cost = fit_costs[limb.name] = self.limb_cost(objective, params, limb)
             if s.arm_search_ratio is not None:
                 level = self._arm_level.get(limb.name, fit_cost)
                 # The level follows slowly, so a failure does not become the norm.
                 self._arm_level[limb.name] = 0.8 * level + 0.2 * fit_cost
                 if fit_cost <= s.arm_search_ratio * level:
-                    continue
+                    quiet.append(limb)
+        if quiet and cluster_fraction is not None:
+            # One surface query for both arms; the search of one arm changes neither the
+            # other's cost nor the voxels on the other's side.
+            sizes = self.arm_clusters(voxels, voxel_size, params, quiet)
+            quiet = [limb for limb in quiet
+                     if sizes[limb.name] < cluster_fraction * self.limb_voxels(limb, voxel_size)]
+            self.cluster_searches += len(sizes) - len(quiet)
+        for limb in LIMBS[:2]:
+            if limb.name not in fit_costs or limb in quiet:
+                continue
+            fit_cost = fit_costs[limb.name]
             side = 1.0 if limb.name[0] == "r" else -1.0
             if v is None:
                 # Only on the frames an arm is searched: most frames stop at the trigger.
@@ -2170,6 +2212,47 @@ class Tracker:
                 self.searches_accepted += 1
                 params = best
         return params, iterations
+
+    def arm_clusters(self, voxels: Any, voxel_size: float, params: F64,
+                     arms: Sequence[Limb]) -> dict[str, int]:
+        """Voxels of the largest unexplained cluster within each arm's reach, on its side.
+
+        Parameters
+        ----------
+        voxels : array_like, shape (M, 3)
+            The frame's surface voxel centres, world metres.
+        voxel_size : float
+            Metres.
+        params : ndarray, shape (24,)
+            The fitted pose.
+        arms : sequence of Limb
+            Arms of :data:`LIMBS`.
+
+        Returns
+        -------
+        dict of str to int
+            By arm name: the voxels of the largest cluster (26-connected) of hull voxels
+            farther than the proposal radius from the whole posed surface
+            (:meth:`unexplained`), outside the torso's box on the arm's side of the body
+            and within the arm's reach; 0 when none holds ``proposal_min_voxels``
+            (``arm_search_cluster_fraction``).
+        """
+        for limb in arms:
+            if not limb.name.endswith("arm"):
+                raise ValueError(f"arm_clusters takes arms, got the limb {limb.name!r}")
+        v = np.asarray(voxels, dtype=np.float64)
+        # Only the arms' regions are queried against the surface: a tenth of the hull each.
+        v = v[self._proposal_region(v, voxel_size, params, {limb.name for limb in arms})]
+        unexplained = self.unexplained(v, voxel_size, params)
+        joints = self.model.joint_array(params)
+        sizes = {}
+        for limb in arms:
+            side = 1.0 if limb.name[0] == "r" else -1.0
+            candidates = unexplained & self._arm_candidates(v, voxel_size, params, side)
+            sizes[limb.name] = hull_target(joints, v, voxel_size, candidates, limb,
+                                           self.settings.proposal_min_voxels,
+                                           self._end_extent[limb.name])[1]
+        return sizes
 
     def search_heading(self, objective: Objective, voxels: Any, voxel_size: float,
                        params: F64, cameras: Sequence[Camera]) -> tuple[F64, int]:
