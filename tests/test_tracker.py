@@ -428,6 +428,12 @@ def test_streaming_smoother_equals_the_offline_filter() -> None:
     assert [r.frame for r in streamed] == list(range(len(values)))
     for a, b in zip(streamed, offline, strict=True):
         np.testing.assert_array_equal(a.params, b.params)
+    # The slow reference for the translation (a plain mean): each tracked frame's window
+    # of up to two frames either side, cut at the ends, its lost frames left out.
+    for i, r in enumerate(offline):
+        window = [values[j] for j in range(max(0, i - 2), min(len(values), i + 3))
+                  if j != 4] if i != 4 else [values[4]]
+        np.testing.assert_allclose(r.params[:3], np.mean(window))
     # Frame 2 averages 0, 1, 5, 2 (frame 4 is lost and left out); the lost frame passes through.
     assert streamed[2].params[0] == pytest.approx(2.0)
     assert streamed[4].params[0] == 7.0

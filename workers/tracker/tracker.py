@@ -2425,17 +2425,13 @@ class TrajectorySmoother:
 
 
 def smooth_trajectory(results: list[FrameResult], width: int = 5) -> list[FrameResult]:
-    """Centred ``width``-frame moving average of a whole sequence (offline)."""
-    if width < 1 or width % 2 == 0:
-        raise ValueError(f"width must be a positive odd number, got {width}")
-    half = width // 2
-    out = []
-    for i, r in enumerate(results):
-        if r.lost or width == 1:
-            out.append(r)
-            continue
-        out.append(_smoothed(results[max(0, i - half):i + half + 1], r))
-    return out
+    """Centred ``width``-frame moving average of a whole sequence (offline).
+
+    The same frames as :class:`TrajectorySmoother` gives streaming, all at once.
+    """
+    smoother = TrajectorySmoother(width)
+    out = [ready for result in results for ready in smoother.push(result)]
+    return out + smoother.flush()
 
 
 def _smoothed(window: Sequence[FrameResult], centre: FrameResult) -> FrameResult:
