@@ -114,6 +114,10 @@ class TrackerConfig:
     tracker refit the body's lengths from bent frames (with 6 cameras or more the whole
     shape, with fewer the legs' split once a knee bends ``leg_refit_bend`` radians;
     docs/initialisation.md 3b and 3e); ``leg_refit_bend`` 0 turns the legs' one off.
+    ``arm_cluster_trigger`` > 0 also searches an arm afresh when the hull voxels left
+    unexplained beside it hold that fraction of the arm's own, on rigs of 6 cameras or
+    more (``TrackerSettings.arm_search_cluster_fraction``; 0, off, by default: it helps
+    upright motion and hurts acrobatics, docs/tracker.md "Session 15").
     """
 
     optimizer: str = "smd"
@@ -127,6 +131,7 @@ class TrackerConfig:
     limits: str = "anatomical"
     shape_refit: bool = True
     leg_refit_bend: float = 1.1
+    arm_cluster_trigger: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -416,7 +421,8 @@ def parse_config(data: Mapping[str, Any], source: str, base: Path,
         reinit_after=t.positive("reinit_after", int, 5),
         limits=t.choice("limits", JOINT_LIMITS, "anatomical"),
         shape_refit=t.get("shape_refit", bool, True),
-        leg_refit_bend=t.positive("leg_refit_bend", float, 1.1, strict=False))
+        leg_refit_bend=t.positive("leg_refit_bend", float, 1.1, strict=False),
+        arm_cluster_trigger=t.positive("arm_cluster_trigger", float, 0.0, strict=False))
     if tracker.leg_refit_bend > math.pi:
         raise t.error("leg_refit_bend", f"{tracker.leg_refit_bend} must be <= pi (radians)")
     if tracker.smoothing % 2 == 0:

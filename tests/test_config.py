@@ -92,6 +92,7 @@ def _first_camera_keys(path: Path, upto: int) -> set[str]:
     ('[tracker]\nlimits = "yoga"', "[tracker].limits", "not one of anatomical, athletic"),
     ("[tracker]\nleg_refit_bend = -0.5", "[tracker].leg_refit_bend", "must be >= 0"),
     ("[tracker]\nleg_refit_bend = 4.0", "[tracker].leg_refit_bend", "must be <= pi"),
+    ("[tracker]\narm_cluster_trigger = -0.1", "[tracker].arm_cluster_trigger", "must be >= 0"),
     ("[tracker]\nshape_refit = 1", "[tracker].shape_refit", "is not bool"),
     ("[supervisor]\nheartbeat_timeout_s = 0.1", "[supervisor].heartbeat_timeout_s",
      "must exceed heartbeat_s"),
@@ -131,6 +132,9 @@ def test_shape_refit_settings_reach_the_tracker() -> None:
     assert default.leg_refit_bend == 1.1
     off = pipeline_settings(_parse("[tracker]\nshape_refit = false\nleg_refit_bend = 0"))
     assert off.refit_after == 0 and off.leg_refit_bend == 0.0
+    assert default.tracker.arm_search_cluster_fraction is None
+    on = pipeline_settings(_parse("[tracker]\narm_cluster_trigger = 0.26"))
+    assert on.tracker.arm_search_cluster_fraction == 0.26
 
 
 def test_load_config_errors_name_the_file(tmp_path: Path) -> None:

@@ -297,7 +297,7 @@ def test_tracker_warm_up_draws_silhouettes(monkeypatch: pytest.MonkeyPatch) -> N
 
 def test_tracker_warm_up_runs_the_arm_cluster_trigger(monkeypatch: pytest.MonkeyPatch) -> None:
     # The cluster trigger runs on rigs of 6 cameras or more only, which the warm-up's
-    # tracking does not use: it is called on its own, when it is on.
+    # tracking does not use: it is called on its own, when it is switched on.
     from dataclasses import replace
 
     from workers.tracker import tracker as tracker_module
@@ -312,13 +312,13 @@ def test_tracker_warm_up_runs_the_arm_cluster_trigger(monkeypatch: pytest.Monkey
         return sizes[-1]
 
     monkeypatch.setattr(tracker_module.Tracker, "arm_clusters", spy)
-    warm_up(PipelineSettings(), VOXEL)
+    warm_up(PipelineSettings(), VOXEL)       # off by default
+    assert sizes == []
+    on = PipelineSettings()
+    on = replace(on, tracker=replace(on.tracker, arm_search_cluster_fraction=0.26))
+    warm_up(on, VOXEL)
     # The warm-up's hull is the model's own: nothing unexplained.
     assert sizes == [{"l_arm": 0, "r_arm": 0}]
-    off = PipelineSettings()
-    off = replace(off, tracker=replace(off.tracker, arm_search_cluster_fraction=None))
-    warm_up(off, VOXEL)
-    assert len(sizes) == 1
 
 
 def test_spread_cameras_pick_the_most_different_directions() -> None:

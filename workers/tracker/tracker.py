@@ -377,9 +377,14 @@ class TrackerSettings:
         fraction of the voxels the arm's own surface occupies
         (:func:`limb_voxel_count`). A forearm opening faster than the fit follows
         leaves its new position unexplained while the folded fit still lies on
-        voxels (CMU-type clip cc_006_10 with 8 cameras: 27-31 % of the arm's
-        voxels at the failing frames, at most 23 % on the frames before). Default
-        0.26, on rigs of ``arm_search_cluster_min_cameras`` only.
+        voxels (clip cc_006_10 with 8 cameras: 27-31 % of the arm's voxels at the
+        failing frames, at most 23 % on the frames before). Measured at 0.26 with
+        8 cameras over eight seeds: CMU 02_01 21.2 -> 20.3 mm (two lost elbows
+        saved), the other upright clips within 0.15 mm, but the cartwheel CMU 05_06
+        40.6 -> 81.0 mm (after the inversion the lost legs' voxels lie in the
+        arms' reach, and the arms are searched onto them; docs/tracker.md,
+        "Session 15"). Off by default; for rigs of
+        ``arm_search_cluster_min_cameras`` whose subjects stay upright.
     arm_search_cluster_min_cameras : int
         The cluster trigger runs on hulls of at least this many cameras (default 6):
         a 4-camera hull's ghost volume makes such clusters on most frames, and the
@@ -496,7 +501,7 @@ class TrackerSettings:
     arm_search_refits: int = 2
     arm_search_cost_slack: float = 1.0
     arm_search_ratio: float | None = 1.3
-    arm_search_cluster_fraction: float | None = 0.26
+    arm_search_cluster_fraction: float | None = None
     arm_search_cluster_min_cameras: int = 6
     arm_twist_acceptance: str = "silhouette"
     arm_twist_cost_slack: float = 1.15
