@@ -30,6 +30,7 @@ from workers.tracker.tracker import (
     LIMBS,
     ROTATION_SLICES,
     FrameResult,
+    Limb,
     Tracker,
     TrackerSettings,
     TrajectorySmoother,
@@ -1082,14 +1083,20 @@ def test_farthest_points_spread_like_a_brute_force_greedy_choice() -> None:
         farthest_points(points, 0, first)
 
 
-def test_arm_search_recovers_an_arm_in_the_wrong_basin(model: BodyModel) -> None:
-    # The 4-camera clips' failures: the upper arm pointing elsewhere and the elbow folded
-    # the wrong amount; the truth costs less, but no descent from the fit reaches it.
+def _lowered_left_arm(model: BodyModel, flexion: float) -> tuple[Limb, np.ndarray, np.ndarray]:
+    """The left arm, a spread pose with that arm swung 0.6 rad down and its elbow bent, and
+    the pose's perfect hull (of the offset surface)."""
     arm = next(limb for limb in LIMBS if limb.name == "l_arm")
     truth = sk.spread_arms_params((0.0, 0.0, 0.0))
     truth[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_x(-0.6))
-    truth[arm.hinge] = 0.9
-    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    truth[arm.hinge] = flexion
+    return arm, truth, perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+
+
+def test_arm_search_recovers_an_arm_in_the_wrong_basin(model: BodyModel) -> None:
+    # The 4-camera clips' failures: the upper arm pointing elsewhere and the elbow folded
+    # the wrong amount; the truth costs less, but no descent from the fit reaches it.
+    arm, truth, voxels = _lowered_left_arm(model, 0.9)
     wrong = truth.copy()
     wrong[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_x(1.1))
     wrong[arm.hinge] = 1.9
@@ -1130,11 +1137,7 @@ def test_arm_search_cluster_trigger_fires_on_an_unexplained_forearm(model: BodyM
     # cc_006_10's 8-camera failure: the elbow opened faster than the fit followed; the
     # folded fit still lies on voxels, so its cost hardly rises, but the opened forearm's
     # voxels are left unexplained beside it.
-    arm = next(limb for limb in LIMBS if limb.name == "l_arm")
-    truth = sk.spread_arms_params((0.0, 0.0, 0.0))
-    truth[arm.ball] = sk.axis_angle(sk.rotation_matrix(truth[arm.ball]) @ sk.rot_x(-0.6))
-    truth[arm.hinge] = 0.3
-    voxels = perfect_hull(offset_model(model, 0.5 * VOXEL), truth)
+    arm, truth, voxels = _lowered_left_arm(model, 0.3)
     folded = truth.copy()
     folded[arm.hinge] = 1.9
     wrist = sk.ALL_JOINTS.index("l_wrist")
