@@ -2173,8 +2173,9 @@ class Tracker:
             quiet = [limb for limb in quiet
                      if sizes[limb.name] < cluster_fraction * self.limb_voxels(limb, voxel_size)]
             self.cluster_searches += len(sizes) - len(quiet)
+        quiet_names = {limb.name for limb in quiet}
         for limb in LIMBS[:2]:
-            if limb.name not in fit_costs or limb in quiet:
+            if limb.name not in fit_costs or limb.name in quiet_names:
                 continue
             fit_cost = fit_costs[limb.name]
             side = 1.0 if limb.name[0] == "r" else -1.0
@@ -2246,7 +2247,8 @@ class Tracker:
             if not limb.name.endswith("arm"):
                 raise ValueError(f"arm_clusters takes arms, got the limb {limb.name!r}")
         v = np.asarray(voxels, dtype=np.float64)
-        # Only the arms' regions are queried against the surface: a tenth of the hull each.
+        # Only the arms' regions are queried against the surface (a third of the hull in
+        # the spread pose).
         v = v[self._proposal_region(v, voxel_size, params, {limb.name for limb in arms})]
         unexplained = self.unexplained(v, voxel_size, params)
         joints = self.model.joint_array(params)
