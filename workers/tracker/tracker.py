@@ -381,9 +381,9 @@ class TrackerSettings:
         failing frames, at most 23 % on the frames before). Measured at 0.26 with
         8 cameras over eight seeds: CMU 02_01 21.2 -> 20.3 mm (two lost elbows
         saved), the other upright clips within 0.15 mm, but the cartwheel CMU 05_06
-        40.6 -> 81.0 mm (after the inversion the lost legs' voxels lie in the
-        arms' reach, and the arms are searched onto them; docs/tracker.md,
-        "Session 15"). Off by default; for rigs of
+        40.6 -> 81.0 mm (clusters of up to twice an arm's voxels in the arms'
+        reach, most likely the legs', and the arms are searched onto them;
+        docs/tracker.md, "Session 15"). Off by default; for rigs of
         ``arm_search_cluster_min_cameras`` whose subjects stay upright.
     arm_search_cluster_min_cameras : int
         The cluster trigger runs on hulls of at least this many cameras (default 6):
