@@ -2154,30 +2154,32 @@ class Tracker:
         v: F64 | None = None
         cluster_fraction = (s.arm_search_cluster_fraction
                             if len(cameras) >= s.arm_search_cluster_min_cameras else None)
-        fit_costs: dict[str, float] = {}
-        quiet: list[Limb] = []          # due arms whose cost stays near its level
+        searched: dict[str, float] = {}    # the arms to search, by name: the fit's cost
+        quiet: list[tuple[Limb, float]] = []    # due arms whose cost stays near its level
         for k, limb in enumerate(LIMBS[:2]):
             if (self._tracked_frames + k * (period // 2)) % period:
                 continue
-            fit_cost = fit_costs[limb.name] = self.limb_cost(objective, params, limb)
+            fit_cost = self.limb_cost(objective, params, limb)
             if s.arm_search_ratio is not None:
                 level = self._arm_level.get(limb.name, fit_cost)
                 # The level follows slowly, so a failure does not become the norm.
                 self._arm_level[limb.name] = 0.8 * level + 0.2 * fit_cost
                 if fit_cost <= s.arm_search_ratio * level:
-                    quiet.append(limb)
+                    quiet.append((limb, fit_cost))
+                    continue
+            searched[limb.name] = fit_cost
         if quiet and cluster_fraction is not None:
             # One surface query for both arms; the search of one arm changes neither the
             # other's cost nor the voxels on the other's side.
-            sizes = self.arm_clusters(voxels, voxel_size, params, quiet)
-            quiet = [limb for limb in quiet
-                     if sizes[limb.name] < cluster_fraction * self.limb_voxels(limb, voxel_size)]
-            self.cluster_searches += len(sizes) - len(quiet)
-        quiet_names = {limb.name for limb in quiet}
+            sizes = self.arm_clusters(voxels, voxel_size, params, [limb for limb, _ in quiet])
+            for limb, fit_cost in quiet:
+                if sizes[limb.name] >= cluster_fraction * self.limb_voxels(limb, voxel_size):
+                    self.cluster_searches += 1
+                    searched[limb.name] = fit_cost
         for limb in LIMBS[:2]:
-            if limb.name not in fit_costs or limb.name in quiet_names:
+            if limb.name not in searched:
                 continue
-            fit_cost = fit_costs[limb.name]
+            fit_cost = searched[limb.name]
             side = 1.0 if limb.name[0] == "r" else -1.0
             if v is None:
                 # Only on the frames an arm is searched: most frames stop at the trigger.
