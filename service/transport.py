@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -124,6 +124,21 @@ def camera_worker(cameras: list[str], camera: str, n_workers: int) -> int:
     from consecutive frames.
     """
     return cameras.index(camera) % n_workers
+
+
+def eos_cameras(header: Mapping[str, Any], cameras: list[str], n_workers: int) -> set[str]:
+    """The cameras an ``eos`` forwarded by a segmentation worker ends.
+
+    The grabber sends its ``eos`` (``cameras``: its own) to every segmentation worker, behind
+    the frames; each forwards it (``worker``: its index) behind its masks. A camera's masks
+    have all arrived once its owner's copy has: the other workers' copies say nothing of it.
+    A header without ``worker`` ends all its cameras. Cameras not in ``cameras`` are ignored.
+    """
+    ended = [str(c) for c in header.get("cameras", []) if c in cameras]
+    worker = header.get("worker")
+    if worker is None:
+        return set(ended)
+    return {c for c in ended if camera_worker(cameras, c, n_workers) == int(worker)}
 
 
 class RoutedSender:
@@ -306,4 +321,5 @@ def wait_for_peers(socket: Socket, monitor: Socket, n_peers: int, timeout_s: flo
 
 
 __all__ = ["RoutedSender", "Sender", "Socket", "bind_monitored", "camera_worker",
-           "drain_newest", "drop_stale_sets", "make_socket", "wait_for_peers", "worker_identity"]
+           "drain_newest", "drop_stale_sets", "eos_cameras", "make_socket", "wait_for_peers",
+           "worker_identity"]

@@ -57,7 +57,9 @@ Message layouts
 ``control`` (in-band on the data streams, so it stays ordered behind the data)
     header: ``v, seq, t_ns, command``. ``command = "eos"``: the end of a replay, with
     ``last_seq`` (the last seq sent) and ``cameras``; every stage forwards it once it has
-    passed on everything before it. No buffers.
+    passed on everything before it. A segmentation worker adds ``worker`` (its index): the
+    grabber sends one eos to each worker, and the reconstructor ends the stream once every
+    camera's owner forwarded one, for then all its masks are in. No buffers.
 """
 
 from __future__ import annotations

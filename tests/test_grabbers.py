@@ -270,18 +270,25 @@ def test_sync_the_reconstructors_rules() -> None:
     assert (stats["complete"], stats["partial"], stats["dropped"], stats["late"]) == (2, 1, 1, 1)
 
 
-def test_sync_under_back_pressure_a_set_times_out_only_behind_a_newer_one() -> None:
+def test_sync_under_back_pressure_a_set_times_out_only_after_the_stream_ended() -> None:
     clock = FakeClock()
     m: FrameSetMatcher[int] = FrameSetMatcher(("a", "b"), 1.0, "drop", clock=clock,
-                                              timeout_needs_newer=True)
+                                              timeout_needs_end=True)
     m.add("a", 0, 0)
     clock.t += 5.0
-    assert m.poll() == []  # nothing newer yet: the pipeline is only slow
-    assert [(s.seq, s.dropped) for s in m.add("a", 1, 1)] == [(0, True)]
+    assert m.poll() == []  # the pipeline is only slow
+    # Newer sets begun by a's worker, seconds ahead of b's, do not make 0 time out.
+    assert m.add("a", 1, 1) == [] and m.add("a", 2, 2) == []
+    clock.t += 5.0
+    assert m.poll() == []
+    # b's later frame (a restarted worker's) makes the sets it skipped final at once.
+    assert [(s.seq, s.dropped) for s in m.add("b", 2, 2)] == [(0, True), (1, True),
+                                                              (2, False)]
+    m.add("a", 3, 3)
     clock.t += 0.5
     assert m.end_stream() == []  # the end of the stream still leaves b its timeout
     clock.t += 0.5
-    assert [(s.seq, s.dropped) for s in m.poll()] == [(1, True)]
+    assert [(s.seq, s.dropped) for s in m.poll()] == [(3, True)]
     # Without the rule the first set would have timed out alone.
     eager: FrameSetMatcher[int] = FrameSetMatcher(("a", "b"), 1.0, "drop", clock=clock)
     eager.add("a", 0, 0)

@@ -16,6 +16,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import msgpack
@@ -121,6 +122,18 @@ def test_drop_stale_sets_drops_whole_sets_never_one_camera_alone() -> None:
     kept, dropped = drop_stale_sets([_frame(4, "a"), _frame(5, "a"), _frame(5, "b")], reached,
                                     ["a", "b"])
     assert [m.seq for m in kept] == [5, 5] and dropped == 1
+
+
+def test_eos_cameras_are_the_forwarding_workers_own() -> None:
+    from service.transport import eos_cameras
+
+    names = ["a", "b", "c", "d", "e"]  # dealt to 2 workers: a c e -> 0, b d -> 1
+    header = {"command": "eos", "cameras": ["a", "b", "c", "d", "e", "x"]}
+    assert eos_cameras({**header, "worker": 0}, names, 2) == {"a", "c", "e"}
+    assert eos_cameras({**header, "worker": 1}, names, 2) == {"b", "d"}
+    # A grabber of some cameras only; an eos not forwarded by a worker ends them all.
+    assert eos_cameras({"cameras": ["b", "c"], "worker": 1}, names, 2) == {"b"}
+    assert eos_cameras(header, names, 2) == set(names)
 
 
 def test_live_mode_smooths_with_live_smoothing_fast_with_smoothing(take: Path,
@@ -246,3 +259,72 @@ def test_corrupt_message_stops_a_worker_with_a_clear_error(take: Path, tmp_path:
     assert worker.returncode == 2
     assert re.search(r"hulltrack: ipc://\S+poses 'pose': corrupt message: buffer 0 has 7 "
                      r"bytes", err), err
+
+
+def test_reconstructor_waits_for_every_workers_end_of_stream(take: Path,
+                                                              tmp_path: Path) -> None:
+    """Under back-pressure a segmentation worker seconds behind the other (a loaded machine)
+    loses none of its cameras: the first worker's eos, and the newer sets it began, do not
+    end the older sets before the slow worker's masks are in (the CI failure of session 15:
+    the service's poses left ``track``'s from frame 16)."""
+    from service.config import TrackerConfig, dump_config, service_rig
+    from service.transport import camera_worker
+    from workers.reconstruction.process import FAST_TIMEOUT_S
+
+    (tmp_path / "s").mkdir()
+    config = replay_config(take, tmp_path / "out", endpoints=ipc_endpoints(tmp_path / "s"),
+                           segmentation_workers=2, resolution=32,
+                           tracker=TrackerConfig(colour=False))
+    path = tmp_path / "service.toml"
+    dump_config(config, path)
+    names = config.camera_names
+    owned = [[c for c in names if camera_worker(names, c, 2) == w] for w in (0, 1)]
+    width, height = service_rig(config)[names[0]].size
+    mask = np.zeros((height, width), np.uint8)
+    mask[height // 4:3 * height // 4, width // 3:2 * width // 3] = 1
+    ctx = zmq.Context()
+    hulls = ctx.socket(zmq.PULL)
+    hulls.setsockopt(zmq.LINGER, 0)
+    hulls.bind(config.endpoints.hull)
+    status = ctx.socket(zmq.PULL)
+    status.setsockopt(zmq.LINGER, 0)
+    status.bind(config.endpoints.status)
+    worker = subprocess.Popen(_hulltrack("worker", "reconstruction", "--config", str(path)),
+                              stderr=subprocess.PIPE, text=True)
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+    push.connect(config.endpoints.masks)
+    received: list[wire.Message] = []
+    try:
+        # Its tables built and kernels compiled: from now on the masks' times are its own.
+        while True:
+            assert status.poll(120_000), "the reconstructor never reported ready"
+            if wire.recv(status, 0, "status").header.get("state") == "ready":
+                break
+        for index in (0, 1):
+            for seq in range(3):
+                for cam in owned[index]:
+                    wire.send(push, f"mask/{cam}", {"seq": seq, "t_ns": seq + 1, "camera": cam,
+                                                    "frame": seq}, [mask])
+            topic, header = wire.control("eos", 3, last_seq=2, cameras=names)
+            wire.send(push, topic, {**header, "worker": index})
+            if index == 0:
+                # Past the set timeout: the old rules completed all three sets without the
+                # second worker's cameras here.
+                time.sleep(FAST_TIMEOUT_S + 1.5)
+        while not (received and received[-1].topic == "control"):
+            assert hulls.poll(60_000), "no hull from the reconstructor within 60 s"
+            received.append(wire.recv(hulls, 0, "hull"))
+    finally:
+        worker.send_signal(signal.SIGTERM)
+        try:
+            _, err = worker.communicate(timeout=30)
+        finally:
+            for sock in (push, hulls, status):
+                sock.close(0)
+            ctx.term()
+    assert worker.returncode == 0, err
+    sets = [m for m in received if m.topic == "hull"]
+    assert [m.seq for m in sets] == [0, 1, 2]
+    assert all(m.header["cameras"] == sorted(names) and not m.header["missing"] for m in sets)
+    assert len(sets[0].arrays[0]) > 0  # a real hull of the box every camera sees

@@ -154,7 +154,9 @@ def test_killed_supervisor_leaves_no_orphan_and_its_folder_is_cleaned(take: Path
             proc.kill()
             proc.wait()
     text = log.read_text()
-    children = [int(p) for p in re.findall(r"\(pid (\d+)\)", text)]
+    # The "started ..." lines only: a worker may already have logged the supervisor's own
+    # pid ("supervisor (pid N) gone") by the time the log is read.
+    children = [int(p) for p in re.findall(r"started .* \(pid (\d+)\)", text)]
     assert len(children) == 5, text  # output, tracker, reconstruction, seg0, grabber
     # Every worker notices by itself (PR_SET_PDEATHSIG = SIGTERM: the normal clean stop).
     wait_for(lambda: not [p for p in children if alive(p)], 20, "the workers to exit")

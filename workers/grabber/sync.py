@@ -15,9 +15,10 @@ trigger share ``seq``. :class:`FrameSetMatcher` collects them and hands out one
   still has ``min_cameras``) or marked dropped (``missing = "drop"``, or too few cameras);
   both are counted;
 - a frame arriving for a set already handed out is discarded and counted as ``late``;
-- with ``timeout_needs_newer`` (back-pressure: a set is only incomplete when a worker died,
-  and a slow machine must not make it time out) a set times out only once a newer set has
-  begun, or after :meth:`FrameSetMatcher.end_stream`.
+- with ``timeout_needs_end`` (back-pressure: a set is only incomplete when a worker died, and
+  a worker restarted after dying delivers later frames, which make the set final) a set
+  times out only after :meth:`FrameSetMatcher.end_stream`: on a loaded machine one worker
+  may run seconds behind another, and a newer set having begun says nothing.
 
 :func:`keep_newest_complete` is the live drop-oldest rule on a batch of handed-out sets:
 every set older than the newest complete one is dropped.
@@ -93,15 +94,15 @@ class FrameSetMatcher(Generic[T]):
         Whether each camera's frames arrive in increasing ``seq`` (straight from a grabber,
         or through one worker per camera: True; a camera's frames spread over parallel
         workers: False).
-    timeout_needs_newer : bool
-        A set times out only once a newer set has begun (or the stream ended,
-        :meth:`end_stream`): under back-pressure the newest set may simply be slow.
+    timeout_needs_end : bool
+        A set times out only once the stream ended (:meth:`end_stream`): under
+        back-pressure a missing frame may simply be slow, however many newer sets began.
     """
 
     def __init__(self, cameras: Sequence[str], timeout_s: float, missing: Missing = "complete",
                  min_cameras: int = 1, clock: Callable[[], float] = time.monotonic,
                  max_pending: int = 64, in_order: bool = True,
-                 timeout_needs_newer: bool = False) -> None:
+                 timeout_needs_end: bool = False) -> None:
         if not cameras:
             raise ValueError("need at least one camera")
         if len(set(cameras)) != len(cameras):
@@ -120,7 +121,7 @@ class FrameSetMatcher(Generic[T]):
         self.min_cameras = int(min_cameras)
         self.max_pending = int(max_pending)
         self.in_order = bool(in_order)
-        self.timeout_needs_newer = bool(timeout_needs_newer)
+        self.timeout_needs_end = bool(timeout_needs_end)
         self._ended = False
         self._clock = clock
         self._pending: dict[int, _Pending[T]] = {}
@@ -182,8 +183,7 @@ class FrameSetMatcher(Generic[T]):
         if len(pending.items) == len(self.cameras):
             return True
         if now - pending.first_seen >= self.timeout_s and (
-                not self.timeout_needs_newer or self._ended
-                or any(other > seq for other in self._pending)):
+                not self.timeout_needs_end or self._ended):
             return True
         if not self.in_order:
             return False

@@ -16,9 +16,14 @@ camera's previous mask; ``[sync].missing = "complete"``, at least ``[sync].min_c
 passed on as dropped; both are counted. Live, every set older than the newest complete set
 of a batch is dropped at once (``stale``, drop-oldest:
 :func:`workers.grabber.sync.keep_newest_complete`). With back-pressure (``replay --pace
-fast``) nothing is missing unless a worker died, so a set only times out once a newer set
-has begun or the stream ended (``timeout_needs_newer``), and after at least
-``FAST_TIMEOUT_S``. A mask from a camera that is not configured is a wire error.
+fast``) nothing is missing unless a worker died, and the restarted worker's later frames
+make the set final, so a set times out only once the stream ended (``timeout_needs_end``),
+and after at least ``FAST_TIMEOUT_S``. The stream ends when the ``eos`` of every camera's
+owning segmentation worker came (:func:`service.transport.eos_cameras`): its masks are
+then all in, and the sets still missing one are final at once. On a loaded machine one
+worker can run seconds behind another; ending at the first worker's ``eos``, or timing a
+set out because a newer one began, completed sets without the slow worker's cameras. A mask
+from a camera that is not configured is a wire error.
 """
 
 from __future__ import annotations
@@ -32,12 +37,16 @@ import zmq
 
 from service import wire
 from service.config import ServiceConfig, service_rig
-from service.lifecycle import WorkerRuntime
-from service.transport import Sender
+from service.lifecycle import WorkerRuntime, log
+from service.transport import Sender, eos_cameras
 from workers.grabber.sync import FrameSetMatcher, MatchedSet, keep_newest_complete
 
 #: Fewest seconds a set waits for a missing camera under back-pressure (replay fast).
 FAST_TIMEOUT_S = 3.0
+
+#: Seconds after the first ``eos`` the other cameras' owners have to forward theirs; past
+#: that (a segmentation worker died holding it) the stream ends with the sets' timeouts.
+EOS_WAIT_S = 30.0
 
 
 def main(config: ServiceConfig, args: argparse.Namespace) -> int:
@@ -83,10 +92,14 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
         sets: FrameSetMatcher[wire.Message] = FrameSetMatcher(
             names, timeout_s, "complete" if config.sync.missing == "complete" else "drop",
             min(config.sync.min_cameras, len(names)),
-            timeout_needs_newer=not live)
+            timeout_needs_end=not live)
         counts = {"completed": 0, "incomplete": 0, "set_dropped": 0, "stale": 0}
         voxel_size = float(grid.voxel_size)
         eos: wire.Message | None = None
+        # The cameras whose owning segmentation worker forwarded the end of the stream, and
+        # when the first eos came; None once the matcher was told.
+        ended: set[str] | None = set()
+        first_eos_s = 0.0
         rt.heartbeat.beat("ready")
         source = config.endpoints.masks
         while not rt.stop():
@@ -98,15 +111,29 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                     except zmq.Again:
                         break
                     if msg.topic == "control":
-                        if msg.header.get("command") == "eos" and eos is None:
-                            eos = msg
-                            batch += sets.end_stream()
+                        if msg.header.get("command") == "eos":
+                            if eos is None:
+                                eos, first_eos_s = msg, time.monotonic()
+                            if ended is not None:
+                                ended |= eos_cameras(msg.header, names,
+                                                     config.segmentation_workers)
                         continue
                     camera = str(msg.header.get("camera"))
                     if camera not in sets.cameras:
                         raise wire.WireError(f"{source} {msg.topic!r}",
                                              f"camera {camera!r} is not configured")
                     batch += sets.add(camera, msg.seq, msg)
+            if eos is not None and ended is not None:
+                if ended >= set(names):
+                    # Every camera's masks are in: what still misses one never gets it.
+                    batch += sets.flush()
+                    ended = None
+                elif time.monotonic() - first_eos_s > EOS_WAIT_S:
+                    log("reconstruction", f"no end of stream from the workers of "
+                        f"{sorted(set(names) - ended)} {EOS_WAIT_S:.0f} s after the first: "
+                        f"ending it", 4)
+                    batch += sets.end_stream()
+                    ended = None
             batch += sets.poll()
             if live:
                 batch, stale = keep_newest_complete(batch)

@@ -87,7 +87,9 @@ def main(config: ServiceConfig, args: argparse.Namespace) -> int:
                 continue
             for msg in batch:
                 if msg.topic == "control":
-                    sender.send(msg.topic, msg.header, msg.arrays, must_arrive=True)
+                    # Which worker passed it on: the reconstructor waits for each camera's.
+                    sender.send(msg.topic, {**msg.header, "worker": args.index or 0},
+                                msg.arrays, must_arrive=True)
                     continue
                 cam = str(msg.header.get("camera", msg.topic.partition("/")[2]))
                 image = msg.arrays[0] if msg.arrays else None
