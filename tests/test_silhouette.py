@@ -321,6 +321,36 @@ def test_tracker_warm_up_runs_the_arm_cluster_trigger(monkeypatch: pytest.Monkey
     assert sizes == [{"l_arm": 0, "r_arm": 0}]
 
 
+def test_tracker_warm_up_reaches_the_output_average_and_the_colour_selection(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Their kernels are outside what tracking a model-coloured hull calls.
+    from dataclasses import replace
+
+    from workers.tracker import colour as colour_module
+    from workers.tracker import tracker as tracker_module
+    from workers.tracker.pipeline import PipelineSettings
+    from workers.tracker.process import warm_up
+
+    called: list[str] = []
+    mean, selection = tracker_module.mean_pose, colour_module.ColourModel.selection
+
+    def mean_spy(*args: Any) -> Any:
+        called.append("mean_pose")
+        return mean(*args)
+
+    def selection_spy(self: Any, *args: Any) -> Any:
+        called.append("selection")
+        return selection(self, *args)
+
+    monkeypatch.setattr(tracker_module, "mean_pose", mean_spy)
+    monkeypatch.setattr(colour_module.ColourModel, "selection", selection_spy)
+    warm_up(PipelineSettings(), VOXEL)
+    assert called == ["mean_pose", "selection"]
+    called.clear()
+    warm_up(replace(PipelineSettings(), colour=False), VOXEL)
+    assert called == ["mean_pose"]
+
+
 def test_spread_cameras_pick_the_most_different_directions() -> None:
     eight = ring(8)
     # Every other camera of a ring of 8 is the most spread set of 4 (any such set is).

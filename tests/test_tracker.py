@@ -44,6 +44,7 @@ from workers.tracker.tracker import (
     nearest_rotation_vector,
     prediction_gains,
     reach_with_extreme,
+    rotation_step,
     smooth_trajectory,
     spin_gains,
     swivel_limb,
@@ -462,6 +463,82 @@ def test_nearest_rotation_vector_keeps_the_rotation_and_takes_the_closest_chart(
                                [0.0, 0.0, 2.0 * math.pi], atol=1e-12)
 
 
+def _rotation_step_reference(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Slow and plain: numpy's matrices through the skeleton's Rodrigues and log map."""
+    return sk.axis_angle(sk.rotation_matrix(after) @ sk.rotation_matrix(before).T)
+
+
+def _extrapolate_reference(cur: np.ndarray, prev: np.ndarray, g: np.ndarray) -> np.ndarray:
+    out = cur + g * (cur - prev)
+    for part in ROTATION_SLICES:
+        step = g[part] * _rotation_step_reference(prev[part], cur[part])
+        out[part] = nearest_rotation_vector(
+            sk.axis_angle(sk.rotation_matrix(step) @ sk.rotation_matrix(cur[part])), cur[part])
+    return out
+
+
+def _mean_pose_reference(p: np.ndarray, centre: int) -> np.ndarray:
+    out = p.mean(axis=0)
+    for part in ROTATION_SLICES:
+        anchor = sk.rotation_matrix(p[centre, part])
+        delta = np.mean([sk.axis_angle(anchor.T @ sk.rotation_matrix(q[part])) for q in p],
+                        axis=0)
+        out[part] = nearest_rotation_vector(
+            sk.axis_angle(anchor @ sk.rotation_matrix(delta)), p[centre, part])
+    return out
+
+
+def _awkward_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Axis-angle vectors (n, 3): random ones, and ones at zero, near zero, at and near a
+    half turn and past it (the kernels' branches)."""
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.choice([0.0, 1e-13, 1e-7, 0.5, 2.0, math.pi - 1e-8, math.pi, math.pi + 1e-3,
+                         4.0, 2.0 * math.pi - 0.01, 7.5], size=n)
+    angles = np.where(rng.random(n) < 0.5, angles, rng.uniform(0.0, 2.0 * math.pi, n))
+    return axes * angles[:, None]
+
+
+def test_rotation_kernels_match_the_plain_numpy_reference() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        a, b = _awkward_rotations(rng, 2)
+        if rng.random() < 0.3:
+            b = a + rng.normal(0.0, 1e-9, 3)     # no step, or nearly none
+        np.testing.assert_allclose(rotation_step(a, b), _rotation_step_reference(a, b),
+                                   atol=1e-9)
+        poses = rng.normal(0.0, 0.4, (2, sk.N_PARAMS))
+        for i, part in enumerate(ROTATION_SLICES):
+            poses[:, part] = _awkward_rotations(rng, 2)
+            if i % 2:
+                poses[1, part] = poses[0, part] + rng.normal(0.0, 0.05, 3)
+        gains = rng.uniform(0.0, 1.0, sk.N_PARAMS)
+        np.testing.assert_allclose(extrapolate_pose(poses[0], poses[1], gains),
+                                   _extrapolate_reference(poses[0], poses[1], gains),
+                                   atol=1e-9)
+        window = rng.normal(0.0, 0.4, (5, sk.N_PARAMS))
+        for part in ROTATION_SLICES:
+            base = _awkward_rotations(rng, 1)[0]
+            window[:, part] = base + rng.normal(0.0, 0.05, (5, 3))
+        centre = int(rng.integers(-5, 5))
+        np.testing.assert_allclose(mean_pose(window, centre),
+                                   _mean_pose_reference(window, centre), atol=1e-9)
+    # The log map's branches, directly: a half turn (the axis from R + I), next to one,
+    # nothing, next to nothing. Next to a half turn the log map is ill-conditioned in any
+    # implementation (sin theta ~ 1e-5 from an angle known to 1e-11: both are 2e-6 off the
+    # matrix), hence the tolerance there.
+    for angle in (math.pi, math.pi - 1e-8, math.pi - 1e-5, 0.0, 1e-10, 1e-6):
+        for axis in [*np.eye(3).tolist(), [0.6, -0.8, 0.0], [-0.48, 0.6, 0.64]]:
+            v = np.asarray(axis) * angle
+            np.testing.assert_allclose(rotation_step(np.zeros(3), v),
+                                       _rotation_step_reference(np.zeros(3), v),
+                                       atol=1e-5 if angle > 3.0 else 1e-12)
+    with pytest.raises(ValueError, match="shape"):
+        extrapolate_pose(np.zeros(24), np.zeros(23), np.zeros(24))
+    with pytest.raises(ValueError, match="shape"):
+        rotation_step(np.zeros(3), np.zeros((3, 1)))
+
+
 def test_mean_pose_averages_rotations_as_rotations() -> None:
     rng = np.random.default_rng(1)
     centre = rng.normal(0.0, 0.4, sk.N_PARAMS)
@@ -542,6 +619,15 @@ def test_mahalanobis_distances_match_a_per_voxel_reference() -> None:
     expected = np.array([[(y - cm.means[c]) @ np.linalg.inv(covs[c]) @ (y - cm.means[c])
                           for c in range(k)] for y in yuv])
     np.testing.assert_allclose(cm.mahalanobis2(colours), expected, rtol=1e-10)
+    # The selection kernel against the same per-voxel reference, at thresholds that split
+    # the distances (uint8 colours, and float ones as given).
+    for threshold in np.quantile(expected, [0.1, 0.5, 0.9]):
+        cm.settings = ColourSettings(threshold=float(threshold))
+        np.testing.assert_array_equal(cm.selection(colours).compatible, expected < threshold)
+        np.testing.assert_array_equal(cm.selection(colours.astype(np.float32)).compatible,
+                                      expected < threshold)
+    with pytest.raises(ValueError, match="shape"):
+        cm.selection(colours[:, :2])
 
 
 def test_colour_model_selects_voxels_of_the_vertex_colour(model: BodyModel) -> None:

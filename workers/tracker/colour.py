@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from workers.tracker import _colour_kernels
 from workers.tracker.mesh import PARTS
 from workers.tracker.model import BodyModel
 from workers.tracker.nearest import VoxelGrid
@@ -224,9 +225,17 @@ class ColourModel:
         return out
 
     def selection(self, voxel_colours: Any) -> ColourSelection:
-        """Which voxels (M, 3 BGR) each cluster may match."""
-        compatible = self.mahalanobis2(voxel_colours) < self.settings.threshold
-        return ColourSelection(self.vertex_class, np.ascontiguousarray(compatible))
+        """Which voxels (M, 3 BGR, 0..255) each cluster may match: squared Mahalanobis
+        distance (:meth:`mahalanobis2`) below ``threshold``, in one kernel pass."""
+        bgr = np.asarray(voxel_colours)
+        if bgr.ndim != 2 or bgr.shape[1] != 3:
+            raise ValueError(f"colours must have shape (N, 3), got {bgr.shape}")
+        if bgr.dtype != np.uint8:
+            bgr = bgr.astype(np.float64)
+        compatible = np.empty((len(bgr), self.means.shape[0]), dtype=np.bool_)
+        _colour_kernels.compatible(np.ascontiguousarray(bgr), _BGR_TO_YUV, self.means,
+                                   self._inverse, float(self.settings.threshold), compatible)
+        return ColourSelection(self.vertex_class, compatible)
 
     def update(self, vertex_ids: Any, matched_colours: Any) -> None:
         """Eq. (7) for each cluster with the mean BGR colour its samples matched.
@@ -260,7 +269,8 @@ class ColourModel:
             members = yuv[classes == c]
             if np.isfinite(s.update_threshold):
                 diff = members - self.means[c]
-                d2 = np.einsum("mi,ij,mj->m", diff, self._inverse[c], diff)
+                # Not a three-operand einsum: numpy runs that as a naive loop.
+                d2 = np.einsum("mi,mi->m", diff @ self._inverse[c], diff)
                 members = members[d2 < s.update_threshold]
                 if not len(members):
                     continue

@@ -80,8 +80,9 @@ def warm_up(settings: PipelineSettings, voxel_size: float, rig: Rig | None = Non
     elbow is bent so that the arm twist starts draw silhouettes (their kernels too).
     """
     from service.skeleton import spread_arms_params
+    from workers.tracker.colour import ColourModel, ColourSettings
     from workers.tracker.model import BodyModel
-    from workers.tracker.tracker import LIMBS
+    from workers.tracker.tracker import LIMBS, mean_pose
 
     model = BodyModel()
     surface = np.flatnonzero(model.surface_mask)
@@ -95,6 +96,13 @@ def warm_up(settings: PipelineSettings, voxel_size: float, rig: Rig | None = Non
     cameras = list(rig.values())[:4] if rig is not None else None
     for frame in range(2):
         tracker.track(frame, voxels, voxel_size, cameras=cameras)
+    # The output's moving average (rotations averaged as rotations) and the colour
+    # selection, which the model-coloured hull above does not reach.
+    mean_pose(np.stack([params, params]), 0)
+    if settings.colour:
+        grey = ColourModel(np.zeros(model.n_vertices, np.int64), np.zeros((1, 3)),
+                           np.eye(3)[None], ColourSettings())
+        grey.selection(np.zeros((1, 3), np.uint8))
     if settings.tracker.arm_search_cluster_fraction is not None:
         # The arm search's cluster trigger runs on larger rigs only, which the four
         # cameras above are not; its kernels are the hull proposals'.

@@ -103,7 +103,7 @@ from numpy.typing import NDArray
 
 from service import skeleton as sk
 from service.calibration import Camera
-from workers.tracker import _proposal_kernels
+from workers.tracker import _proposal_kernels, _rotation_kernels
 from workers.tracker.colour import ColourModel
 from workers.tracker.init import FIT_RESOLUTION
 from workers.tracker.limits import JointLimits, constrain
@@ -1315,6 +1315,8 @@ LEG_PARAMS[[sk.PARAM_NAMES.index("l_knee"), sk.PARAM_NAMES.index("r_knee")]] = T
 #: The parameter slices that are axis-angle rotations (the torso's and the ball joints').
 ROTATION_SLICES: tuple[slice, ...] = (sk.TORSO_R, sk.L_SHOULDER, sk.R_SHOULDER, sk.L_HIP,
                                       sk.R_HIP)
+#: The first parameter of each of :data:`ROTATION_SLICES` (the kernels' ``starts``).
+ROTATION_STARTS = np.array([part.start for part in ROTATION_SLICES], dtype=np.int64)
 
 
 def nearest_rotation_vector(rvec: Any, reference: Any) -> F64:
@@ -1372,13 +1374,9 @@ def mean_pose(poses: Any, centre: int) -> F64:
                          f"got {p.shape}")
     if not -len(p) <= centre < len(p):
         raise ValueError(f"centre {centre} is not an index of {len(p)} poses")
-    out = p.mean(axis=0)
-    for part in ROTATION_SLICES:
-        anchor = sk.rotation_matrix(p[centre, part])
-        delta = np.mean([sk.axis_angle(anchor.T @ sk.rotation_matrix(q[part])) for q in p],
-                        axis=0)
-        out[part] = nearest_rotation_vector(
-            sk.axis_angle(anchor @ sk.rotation_matrix(delta)), p[centre, part])
+    out = np.empty(sk.N_PARAMS)
+    _rotation_kernels.mean_rotations(np.ascontiguousarray(p), centre % len(p), ROTATION_STARTS,
+                                     out)
     return out
 
 
@@ -1386,7 +1384,14 @@ def rotation_step(before: Any, after: Any) -> F64:
     """The rotation (3,) from one axis-angle vector's rotation to the next's, in the parent's
     frame: ``log(R_after R_before^T)``, radians (for the torso the world's axes, so a turn
     about the vertical is the z component whatever the chart of either vector)."""
-    return sk.axis_angle(sk.rotation_matrix(after) @ sk.rotation_matrix(before).T)
+    a = np.asarray(before, dtype=np.float64)
+    b = np.asarray(after, dtype=np.float64)
+    if a.shape != (3,) or b.shape != (3,):
+        raise ValueError(f"before and after must have shape (3,), got {a.shape} and "
+                         f"{b.shape}")
+    out = np.empty(3)
+    _rotation_kernels.rotation_step(np.ascontiguousarray(a), np.ascontiguousarray(b), out)
+    return out
 
 
 def extrapolate_pose(current: Any, previous: Any, gains: Any) -> F64:
@@ -1406,14 +1411,13 @@ def extrapolate_pose(current: Any, previous: Any, gains: Any) -> F64:
     gains : array_like, shape (24,)
         Velocity gains (:func:`prediction_gains`, :func:`spin_gains`).
     """
-    cur = np.asarray(current, dtype=np.float64)
-    prev = np.asarray(previous, dtype=np.float64)
-    g = np.asarray(gains, dtype=np.float64)
-    out = cur + g * (cur - prev)
-    for part in ROTATION_SLICES:
-        step = g[part] * rotation_step(prev[part], cur[part])
-        out[part] = nearest_rotation_vector(
-            sk.axis_angle(sk.rotation_matrix(step) @ sk.rotation_matrix(cur[part])), cur[part])
+    cur, prev, g = (np.ascontiguousarray(x, dtype=np.float64)
+                    for x in (current, previous, gains))
+    if any(a.shape != (sk.N_PARAMS,) for a in (cur, prev, g)):
+        raise ValueError(f"current, previous and gains must have shape ({sk.N_PARAMS},), "
+                         f"got {cur.shape}, {prev.shape} and {g.shape}")
+    out = np.empty(sk.N_PARAMS)
+    _rotation_kernels.extrapolate(cur, prev, g, ROTATION_STARTS, out)
     return out
 
 
