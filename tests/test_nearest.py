@@ -188,3 +188,80 @@ def test_bad_input_raises_clear_errors() -> None:
                      compatible=np.ones((10, 1), dtype=bool))
     with pytest.raises(ValueError, match="max_distance"):
         grid.nearest(np.zeros((1, 3)), max_distance=-1.0)
+
+
+def _lattice_case(seed: int, edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Surface-like voxels on a lattice of ``edge`` (shuffled), and queries near them (most
+    within a voxel or two, as the tracker's), farther, far outside and exactly between
+    nodes (ties)."""
+    rng = np.random.default_rng(seed)
+    voxels = _surface_like(rng, 4000, edge)
+    voxels = voxels[rng.permutation(len(voxels))]
+    near = voxels[rng.integers(0, len(voxels), 300)] + rng.normal(0.0, edge, (300, 3))
+    mid = voxels[rng.integers(0, len(voxels), 60)].astype(np.float64) + 0.5 * edge * \
+        rng.integers(-2, 3, (60, 3))
+    queries = np.concatenate([near, mid, rng.random((60, 3)) * [1.0, 0.6, 1.8] - [0.4, 0.3, 0.0],
+                              [[30.0, 0.0, 1.0], [0.0, -1e6, 0.0]]])
+    return voxels, queries
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("max_distance", [0.05, math.inf])
+def test_lattice_table_gives_the_same_answers_as_brute_force(seed: int,
+                                                             max_distance: float) -> None:
+    edge = 0.021
+    voxels, queries = _lattice_case(seed, edge)
+    grid = VoxelGrid(voxels, 2 * edge, lattice=edge)
+    assert grid.has_lattice
+    rng = np.random.default_rng(seed)
+    mask = rng.random(len(voxels)) < 0.4
+    classes = rng.integers(0, 3, len(queries))
+    compatible = rng.random((len(voxels), 3)) < 0.5
+    for kwargs, allowed in (({}, None), ({"mask": mask}, mask[None, :]),
+                            ({"classes": classes, "compatible": compatible},
+                             compatible[:, classes].T)):
+        index, distance = grid.nearest(queries, max_distance=max_distance, **kwargs)
+        ref_index, ref_distance = _brute_force(voxels, queries, allowed, max_distance)
+        np.testing.assert_array_equal(index, ref_index)
+        np.testing.assert_array_equal(distance, ref_distance)
+        # And bit for bit the shells' answers (the tracker's poses do not change).
+        shells = VoxelGrid(voxels, 2 * edge).nearest(queries, max_distance=max_distance,
+                                                    **kwargs)
+        np.testing.assert_array_equal(index, shells[0])
+        np.testing.assert_array_equal(distance, shells[1])
+
+
+def test_lattice_table_only_for_voxels_on_one_lattice() -> None:
+    edge = 0.02
+    voxels, queries = _lattice_case(3, edge)
+    assert VoxelGrid(voxels, 2 * edge, lattice=edge).has_lattice
+    # float32 centres sit within rounding of their nodes: within the deviation allowed.
+    jittered = voxels + np.random.default_rng(0).normal(0.0, 1e-4 * edge, voxels.shape)
+    assert VoxelGrid(jittered.astype(np.float32), 2 * edge, lattice=edge).has_lattice
+    # Off the nodes, two voxels on one node, a spacing that is not theirs, a table too
+    # large: no table, and the shells give the same answers.
+    off = voxels + np.random.default_rng(1).normal(0.0, 0.2 * edge, voxels.shape)
+    twice = np.concatenate([voxels, voxels[:1]])
+    far = np.concatenate([voxels, voxels[:1] + 300 * edge]).astype(np.float32)
+    assert VoxelGrid(np.concatenate([voxels, voxels[:1] + 30 * edge]).astype(np.float32),
+                     2 * edge, lattice=edge).has_lattice  # on the lattice, a smaller table
+    for points, size in ((off, edge), (twice, edge), (voxels, 0.7 * edge), (far, edge)):
+        grid = VoxelGrid(points.astype(np.float32), 2 * edge, lattice=size)
+        assert not grid.has_lattice
+        np.testing.assert_array_equal(grid.nearest(queries)[0],
+                                      _brute_force(points.astype(np.float32), queries)[0])
+    assert not VoxelGrid(voxels, 2 * edge).has_lattice
+    assert not VoxelGrid(np.zeros((0, 3), np.float32), lattice=edge).has_lattice
+    with pytest.raises(ValueError, match="lattice must be a positive"):
+        VoxelGrid(voxels, lattice=0.0)
+
+
+def test_lattice_offsets_are_every_short_offset_shortest_first() -> None:
+    from workers.tracker.nearest import lattice_offsets
+
+    offsets, norms = lattice_offsets(3)
+    brute = [(x, y, z) for x in range(-3, 4) for y in range(-3, 4) for z in range(-3, 4)
+             if x * x + y * y + z * z <= 9]
+    assert sorted(map(tuple, offsets.tolist())) == sorted(brute)
+    np.testing.assert_allclose(norms, np.linalg.norm(offsets, axis=1))
+    assert np.all(np.diff(norms) >= 0.0) and tuple(offsets[0]) == (0, 0, 0)

@@ -4,8 +4,9 @@ Prints median wall times on one thread (NUMBA_NUM_THREADS=1) of: model
 construction, forward kinematics, skinning (all vertices and a 200-vertex
 subset), skinning with the analytic Jacobian for 200 vertices, the joint-limit
 projection, and the grid-hash closest-voxel search (build + 200 queries
-against ~8k surface voxels of the posed model) next to scipy's cKDTree on the
-same data.
+against ~8k surface voxels of the posed model), with and without the lattice
+table the tracker's objective builds (``VoxelGrid(..., lattice=edge)``), next to
+scipy's cKDTree on the same data.
 
 Usage: ``python tools/bench_model.py [--repeats N] [--seed S]``
 """
@@ -20,6 +21,7 @@ import argparse
 import math
 import time
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +31,7 @@ from service import skeleton as sk
 from workers.tracker.limits import constrain
 from workers.tracker.model import BodyModel
 from workers.tracker.nearest import VoxelGrid
+from workers.tracker.objective import Objective
 
 
 def median_time(fn: Callable[[], object], repeats: int) -> float:
@@ -101,11 +104,16 @@ def main() -> int:
     cell = 2.0 * edge
     tree = cKDTree(voxels)
     grid = VoxelGrid(voxels, cell)
+    lattice = VoxelGrid(voxels, cell, lattice=edge)
+    assert lattice.has_lattice
     print(f"closest voxel: {len(voxels)} surface voxels of {edge * 100:.2f} cm (spread-arms "
           f"pose), {len(ids)} queries, cell {cell * 100:.1f} cm = 2 voxels, grid {grid.shape}")
     t_build = median_time(lambda: VoxelGrid(voxels, cell), n // 4)
     t_kd_build = median_time(lambda: cKDTree(voxels), n // 4)
+    t_lattice_build = median_time(lambda: VoxelGrid(voxels, cell, lattice=edge),
+                                  n // 4)
     print(f"  {'grid build':40s} {t_build * 1e6:8.1f} us")
+    print(f"  {'grid build with the lattice table':40s} {t_lattice_build * 1e6:8.1f} us")
     print(f"  {'cKDTree build':40s} {t_kd_build * 1e6:8.1f} us")
     for label, translation, rotation in (("near the optimum (6 mm, 1 deg)", 0.006, 1.0),
                                          ("perturbed (3 cm, 5 deg)", 0.03, 5.0)):
@@ -132,11 +140,24 @@ def main() -> int:
         def kdtree_query_run(q: NDArray[np.float64] = queries) -> None:
             tree.query(q, workers=1)
 
+        def lattice_run(q: NDArray[np.float64] = queries) -> None:
+            lattice.nearest(q, max_distance=0.15)
+
+        def lattice_class_run(q: NDArray[np.float64] = queries, c: NDArray[np.int64] = classes,
+                              m: NDArray[np.bool_] = compatible) -> None:
+            lattice.nearest(q, classes=c, compatible=m, max_distance=0.15)
+
+        def shells_run(q: NDArray[np.float64] = queries) -> None:
+            grid.nearest(q, max_distance=0.15)
+
         t_grid = median_time(grid_run, n // 4)
         t_query = median_time(query_run, n // 4)
         t_class = median_time(class_run, n // 4)
         t_kd = median_time(kdtree_run, n // 4)
         t_kd_query = median_time(kdtree_query_run, n // 4)
+        t_lattice = median_time(lattice_run, n // 4)
+        t_lattice_class = median_time(lattice_class_run, n // 4)
+        t_shells = median_time(shells_run, n // 4)
         median_nn = float(np.median(tree.query(queries)[0]))
         print(f" queries {label}, median distance {median_nn * 100:.1f} cm:")
         print(f"  {'grid build + 200 queries':40s} {t_grid * 1e6:8.1f} us")
@@ -146,6 +167,23 @@ def main() -> int:
         print(f"  {'  cKDTree 200 queries':40s} {t_kd_query * 1e6:8.1f} us")
         print(f"  grid / cKDTree, build + query: {t_grid / t_kd:.2f}; query only: "
               f"{t_query / t_kd_query:.2f}")
+        print(f"  {'  200 queries within 15 cm, shells':40s} {t_shells * 1e6:8.1f} us")
+        print(f"  {'  the same, lattice table':40s} {t_lattice * 1e6:8.1f} us "
+              f"({t_shells / t_lattice:.1f} times faster)")
+        print(f"  {'  lattice, 4 colour classes (50%)':40s} {t_lattice_class * 1e6:8.1f} us")
+        # The objective as the tracker evaluates it: 200 samples skinned with their
+        # Jacobian, matched and turned into gradient rows, in one kernel call.
+        with_table = Objective(model, voxels, edge, 0.15)
+        without = Objective(model, voxels, edge, 0.15, grid=VoxelGrid(voxels, cell))
+
+        def evaluate(objective: Objective, p: NDArray[np.float64] = pose) -> None:
+            objective.evaluate(p, ids)
+
+        t_shells = median_time(partial(evaluate, without), n // 4)
+        t_table = median_time(partial(evaluate, with_table), n // 4)
+        print(f"  {'objective, 200 samples, shells':40s} {t_shells * 1e6:8.1f} us")
+        print(f"  {'  the same, lattice table':40s} {t_table * 1e6:8.1f} us "
+              f"({t_shells / t_table:.1f} times faster)")
     return 0
 
 

@@ -4,6 +4,7 @@ Usage::
 
     NUMBA_NUM_THREADS=1 python tools/bench_tracker.py [TAKE] [--optimizer smd|lm] [--no-color]
     NUMBA_NUM_THREADS=1 python tools/bench_tracker.py --perfect [--motion NAME] [--frames N]
+    NUMBA_NUM_THREADS=1 python tools/bench_tracker.py TAKE --compare-lattice ROUNDS
 
 With a TAKE (e.g. from ``hulltrack synth``) the whole one-process pipeline runs
 (segmentation, hull, texture, tracking) and the per-stage medians and the
@@ -11,7 +12,11 @@ limb-joint error against ``truth.jsonl`` are printed. Without one, a 4-camera
 take of the ``turn`` motion is synthesised into a temporary folder first
 (320x240, 60 frames). ``--perfect`` instead tracks "perfect" hulls made of the
 model's own surface vertices (2 cm voxels) of a built-in motion: the optimiser
-alone, without reconstruction errors.
+alone, without reconstruction errors. ``--compare-lattice`` runs the take's pipeline
+ROUNDS times with the closest-voxel search's lattice table off and on in turn, in
+one process (the same poses, bit for bit: only the search differs), and prints the
+median tracking CPU milliseconds per frame of each run: a comparison that the
+machine's drift from one process to the next does not blur.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -100,6 +106,46 @@ def bench_take(take_path: Path, optimizer: str, colour: bool, seed: int) -> None
           f"p95 {summary['p95_mm']} mm, max {summary['max_mm']} mm, lost {summary['lost']}")
 
 
+def compare_lattice(take_path: Path, rounds: int, seed: int) -> None:
+    """Tracking CPU ms per frame with the lattice table off and on, alternating."""
+    from service.take import Take
+    from workers.tracker import nearest
+    from workers.tracker import tracker as tracker_module
+    from workers.tracker.pipeline import PipelineSettings, TakePipeline
+
+    take = Take.open(take_path)
+    cpu_ms: list[float] = []
+    track = tracker_module.Tracker.track
+
+    def timed(self: Any, *args: Any, **kwargs: Any) -> Any:
+        c0 = time.thread_time()
+        try:
+            return track(self, *args, **kwargs)
+        finally:
+            cpu_ms.append((time.thread_time() - c0) * 1e3)
+
+    tracker_module.Tracker.track = timed  # type: ignore[method-assign]
+    nodes = nearest.MAX_LATTICE_NODES
+    medians: dict[str, list[float]] = {"shells": [], "lattice table": []}
+    try:
+        for _ in range(rounds):
+            for name, limit in (("shells", 0), ("lattice table", nodes)):
+                nearest.MAX_LATTICE_NODES = limit  # 0: no table is ever built
+                cpu_ms.clear()
+                for _frame in TakePipeline(take, PipelineSettings(seed=seed)).run():
+                    pass
+                medians[name].append(float(np.median(cpu_ms[5:])))
+    finally:
+        nearest.MAX_LATTICE_NODES = nodes
+        tracker_module.Tracker.track = track  # type: ignore[method-assign]
+    print(f"take {take_path}: tracking CPU ms per frame (median over the frames after the "
+          f"fifth), {rounds} rounds")
+    for name, values in medians.items():
+        print(f"  {name}: " + ", ".join(f"{v:.2f}" for v in values))
+    shells, table = np.median(medians["shells"]), np.median(medians["lattice table"])
+    print(f"  ratio shells / lattice table: {shells / table:.2f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -110,7 +156,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--optimizer", choices=("smd", "lm"), default="smd")
     parser.add_argument("--no-color", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compare-lattice", type=int, metavar="ROUNDS", default=0)
     args = parser.parse_args(argv)
+    if args.compare_lattice:
+        if args.take is None:
+            parser.error("--compare-lattice needs a TAKE")
+        compare_lattice(args.take, args.compare_lattice, args.seed)
+        return 0
     if args.perfect:
         bench_perfect(args.motion, args.frames, args.optimizer, args.seed)
         return 0

@@ -185,3 +185,112 @@ def query_grid(queries: np.ndarray, origin: np.ndarray, cell: float, dims: np.nd
                 break
         index_out[q] = best_idx
         distance_out[q] = math.sqrt(best_d2) if best_idx >= 0 else math.inf
+
+
+# --------------------------------------------------------------------------- lattice search
+#
+# Surface voxels of a reconstruction are the centres of a regular lattice: with one voxel per
+# node, a dense table ``lattice_index`` (flat C order over ``lattice_dims``, -1 where empty,
+# padded by the scan's radius beyond the voxels' extent) finds the voxel at a node in one
+# look-up. A query visits the nodes at integer offsets from its nearest node in increasing
+# offset length (``deltas`` (K,): the offsets as flat index steps; ``offset_norms`` (K,)
+# their lengths; ``radius`` the longest): a voxel at offset ``o`` lies at least
+# ``(|o| - r) * size - deviation`` from the query (``r`` its distance to its own node, in
+# node units; ``deviation`` the largest distance of a voxel from its node), so the scan stops
+# once that bound exceeds the best distance -- the same exact answer as the shells of
+# :func:`query_grid`, ties included, for a fraction of the work near the surface. A query
+# whose node lies within ``radius`` of the table's edge, or whose answer the offsets do not
+# reach, goes to the shells. ``geometry`` is (origin x, y, z, size, deviation, radius).
+
+
+@njit(cache=True)
+def build_lattice(points: np.ndarray, geometry: np.ndarray, dims: np.ndarray,
+                  index_out: np.ndarray) -> float:
+    """Fill ``index_out`` (prod(dims),) int32, -1 where empty, with the voxel at each node.
+
+    Returns the largest distance (metres) of a point from its node, or -1.0 when two points
+    share a node or one falls outside the table (then the table is unusable:
+    :func:`query_grid` serves every query).
+    """
+    ox, oy, oz, size = geometry[0], geometry[1], geometry[2], geometry[3]
+    ny, nz = dims[1], dims[2]
+    deviation = 0.0
+    for i in range(points.shape[0]):
+        fx = (points[i, 0] - ox) / size
+        fy = (points[i, 1] - oy) / size
+        fz = (points[i, 2] - oz) / size
+        ix, iy, iz = int(np.rint(fx)), int(np.rint(fy)), int(np.rint(fz))
+        if ix < 0 or iy < 0 or iz < 0 or ix >= dims[0] or iy >= ny or iz >= nz:
+            return -1.0
+        dx, dy, dz = fx - ix, fy - iy, fz - iz
+        deviation = max(deviation, math.sqrt(dx * dx + dy * dy + dz * dz) * size)
+        c = (ix * ny + iy) * nz + iz
+        if index_out[c] >= 0:
+            return -1.0
+        index_out[c] = i
+    return deviation
+
+
+@njit(cache=True)
+def query_voxels(queries: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray,
+                 cell_start: np.ndarray, order: np.ndarray, sorted_points: np.ndarray,
+                 points: np.ndarray, geometry: np.ndarray, lattice_dims: np.ndarray,
+                 lattice_index: np.ndarray, deltas: np.ndarray, offset_norms: np.ndarray,
+                 mode: int, mask: np.ndarray, classes: np.ndarray, compatible: np.ndarray,
+                 max_d2: float, index_out: np.ndarray, distance_out: np.ndarray) -> None:
+    """:func:`query_grid`'s answers, by the lattice scan where the table exists
+    (``lattice_index`` not empty) and the shells of cells where it does not or the scan
+    does not resolve the query."""
+    if lattice_index.shape[0] == 0:
+        query_grid(queries, origin, cell, dims, cell_start, order, sorted_points, mode, mask,
+                   classes, compatible, max_d2, index_out, distance_out)
+        return
+    # The scan is written out here, not in a helper: as a function returning a tuple per
+    # query it ran five times slower (measured).
+    ox, oy, oz, size, deviation = (geometry[0], geometry[1], geometry[2], geometry[3],
+                                   geometry[4])
+    radius = geometry[5]
+    ny, nz = lattice_dims[1], lattice_dims[2]
+    hx, hy, hz = (lattice_dims[0] - 1 - radius, lattice_dims[1] - 1 - radius,
+                  lattice_dims[2] - 1 - radius)
+    for q in range(queries.shape[0]):
+        qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
+        ux, uy, uz = (qx - ox) / size, (qy - oy) / size, (qz - oz) / size
+        cx, cy, cz = np.rint(ux), np.rint(uy), np.rint(uz)
+        resolved = False
+        best_d2 = max_d2
+        best = -1
+        # Every visited node inside the table (no per-node checks); else the shells.
+        if radius <= cx <= hx and radius <= cy <= hy and radius <= cz <= hz:
+            cls = classes[q] if mode == 2 else 0
+            r = math.sqrt((ux - cx) ** 2 + (uy - cy) ** 2 + (uz - cz) ** 2)
+            centre = (int(cx) * ny + int(cy)) * nz + int(cz)
+            for k in range(deltas.shape[0]):
+                # Conservative by 1e-9 m for the rounding of the bound itself.
+                bound = (offset_norms[k] - r) * size - deviation - 1e-9
+                if bound > 0.0 and bound * bound > best_d2:
+                    resolved = True
+                    break
+                hit = int(lattice_index[centre + deltas[k]])
+                if hit < 0:
+                    continue
+                if mode == 1:
+                    if not mask[hit]:
+                        continue
+                elif mode == 2:
+                    if not compatible[hit, cls]:
+                        continue
+                dx = points[hit, 0] - qx
+                dy = points[hit, 1] - qy
+                dz = points[hit, 2] - qz
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < best_d2 or (d2 == best_d2 and (best < 0 or hit < best)):
+                    best_d2 = d2
+                    best = hit
+        if resolved:
+            index_out[q] = best
+            distance_out[q] = math.sqrt(best_d2) if best >= 0 else math.inf
+        else:
+            query_grid(queries[q:q + 1], origin, cell, dims, cell_start, order, sorted_points,
+                       mode, mask, classes[q:q + 1] if mode == 2 else classes, compatible,
+                       max_d2, index_out[q:q + 1], distance_out[q:q + 1])

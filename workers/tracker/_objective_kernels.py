@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 from workers.tracker._kernels import forward_kinematics, skin_jacobian
-from workers.tracker._nearest_kernels import query_grid
+from workers.tracker._nearest_kernels import query_voxels
 
 
 @njit(cache=True)
@@ -55,7 +55,9 @@ def evaluate_sample(params: np.ndarray, vertex_ids: np.ndarray, skeleton: np.nda
                     skin_segments: np.ndarray, skin_weights: np.ndarray,
                     skin_local: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray,
                     cell_start: np.ndarray, order: np.ndarray, sorted_points: np.ndarray,
-                    voxels: np.ndarray, mode: int, vertex_class: np.ndarray,
+                    voxels: np.ndarray, geometry: np.ndarray, lattice_dims: np.ndarray,
+                    lattice_index: np.ndarray, deltas: np.ndarray, offset_norms: np.ndarray,
+                    mode: int, vertex_class: np.ndarray,
                     compatible: np.ndarray, max_distance: float, tiny: float,
                     weights: np.ndarray, points: np.ndarray, jac: np.ndarray,
                     index: np.ndarray, distance: np.ndarray, rows: np.ndarray,
@@ -64,7 +66,7 @@ def evaluate_sample(params: np.ndarray, vertex_ids: np.ndarray, skeleton: np.nda
 
     The composition of :func:`~workers.tracker._kernels.forward_kinematics`,
     :func:`~workers.tracker._kernels.skin_jacobian`,
-    :func:`~workers.tracker._nearest_kernels.query_grid` (``mode`` 0: every
+    :func:`~workers.tracker._nearest_kernels.query_voxels` (``mode`` 0: every
     voxel; 2: colour classes ``vertex_class[vertex_ids]`` against
     ``compatible``) and :func:`distance_rows`, without the Python calls and
     checks between them (the optimisers run it tens of times per frame).
@@ -99,9 +101,10 @@ def evaluate_sample(params: np.ndarray, vertex_ids: np.ndarray, skeleton: np.nda
         index[i] = -1
         distance[i] = math.inf
     if voxels.shape[0] > 0:
-        query_grid(points, origin, cell, dims, cell_start, order, sorted_points, mode,
-                   np.zeros(1, dtype=np.bool_), classes, compatible,
-                   max_distance * max_distance, index, distance)
+        query_voxels(points, origin, cell, dims, cell_start, order, sorted_points, voxels,
+                     geometry, lattice_dims, lattice_index, deltas, offset_norms, mode,
+                     np.zeros(1, dtype=np.bool_), classes, compatible,
+                     max_distance * max_distance, index, distance)
     cost = distance_rows(points, jac, voxels, index, distance, max_distance, tiny, weights,
                          rows, gradient)
     return 0, cost

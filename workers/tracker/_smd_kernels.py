@@ -66,7 +66,9 @@ def smd_stage(p: np.ndarray, free: np.ndarray, plan_ids: np.ndarray, plan_lo: np
               segment_params: np.ndarray, segment_param_count: np.ndarray,
               skin_segments: np.ndarray, skin_weights: np.ndarray, skin_local: np.ndarray,
               origin: np.ndarray, cell: float, dims: np.ndarray, cell_start: np.ndarray,
-              order: np.ndarray, sorted_points: np.ndarray, voxels: np.ndarray, mode: int,
+              order: np.ndarray, sorted_points: np.ndarray, voxels: np.ndarray,
+              geometry: np.ndarray, lattice_dims: np.ndarray, lattice_index: np.ndarray,
+              deltas: np.ndarray, offset_norms: np.ndarray, mode: int,
               vertex_class: np.ndarray, compatible: np.ndarray, max_distance: float,
               tiny: float, costs: np.ndarray, last_ids: np.ndarray
               ) -> tuple[int, int, bool]:
@@ -110,7 +112,8 @@ def smd_stage(p: np.ndarray, free: np.ndarray, plan_ids: np.ndarray, plan_lo: np
         status, cost = evaluate_sample(
             p, last_ids, skeleton, segment_params, segment_param_count, skin_segments,
             skin_weights, skin_local, origin, cell, dims, cell_start, order, sorted_points,
-            voxels, mode, vertex_class, compatible, max_distance, tiny, weights, points, jac,
+            voxels, geometry, lattice_dims, lattice_index, deltas, offset_norms, mode,
+            vertex_class, compatible, max_distance, tiny, weights, points, jac,
             index, distance, rows, gradient)
         if status != 0:
             return status, it, False

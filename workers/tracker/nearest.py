@@ -7,7 +7,11 @@ set changes every frame (a few thousand surface voxels) and is queried by a
 few hundred vertices per SMD iteration, so the structure must be cheap to
 build: a uniform grid hash (a dense array of cubic cells of a few voxels,
 filled by a counting sort) searched in shells of cells outward from the
-query's cell until the best distance is certain.
+query's cell until the best distance is certain. Given the voxels' edge
+(``lattice``), the grid also keeps a dense table of the lattice nodes the
+voxel centres sit on, and a query near the surface visits the nodes around
+its own in order of distance instead: the same exact answers, 3-4 times
+faster (docs/tracker_model.md, "Closest-voxel search").
 
 Frames and units: world metres (Z up), as the voxel centres.
 """
@@ -30,6 +34,36 @@ DEFAULT_CELL_SIZE = 0.04
 
 #: Upper bound on the number of grid cells (memory guard against a tiny cell size).
 MAX_CELLS = 1 << 24
+
+#: Upper bound on the lattice table's nodes (int32 each); a larger extent goes without it.
+MAX_LATTICE_NODES = 1 << 23
+
+#: A voxel farther than this fraction of the edge from its lattice node: no lattice (the
+#: scan's bound loosens by that distance; a real hull's centres sit on the nodes).
+MAX_LATTICE_DEVIATION = 0.05
+
+#: Offsets (node units) the lattice scan visits: it answers a query whose closest voxel lies
+#: within about (LATTICE_RADIUS - 1) edges (most of the tracker's, near the surface); the
+#: shells answer the others (a longer scan costs more than their cells of two voxels do).
+LATTICE_RADIUS = 3
+
+_NO_LATTICE = (np.zeros(6), np.zeros(3, dtype=np.int64), np.zeros(0, dtype=np.int32),
+               np.zeros(0, dtype=np.int64), np.zeros(0))
+_OFFSETS: dict[int, tuple[I64, F64]] = {}
+
+
+def lattice_offsets(radius: int) -> tuple[I64, F64]:
+    """Integer offsets (K, 3) of length at most ``radius`` and their lengths (K,), shortest
+    first (ties in C order of the offset), cached per radius."""
+    if radius not in _OFFSETS:
+        axis = np.arange(-radius, radius + 1)
+        grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+        norms = np.sqrt((grid.astype(np.float64) ** 2).sum(axis=1))
+        keep = norms <= radius
+        order = np.argsort(norms[keep], kind="stable")
+        _OFFSETS[radius] = (np.ascontiguousarray(grid[keep][order], dtype=np.int64),
+                            np.ascontiguousarray(norms[keep][order]))
+    return _OFFSETS[radius]
 
 _EMPTY_MASK = np.zeros(1, dtype=np.bool_)
 _EMPTY_CLASSES = np.zeros(1, dtype=np.int64)
@@ -58,6 +92,11 @@ class VoxelGrid:
         Surface voxel centres, world metres. May be empty.
     cell_size : float
         Edge of the hash cells, metres (a few voxel edges is best).
+    lattice : float, optional
+        The voxels' edge, metres, when their centres sit on a lattice of that spacing (a
+        reconstruction's do): the lattice table is built, unless two voxels share a node,
+        one lies more than ``MAX_LATTICE_DEVIATION`` edges off its node or the extent
+        needs more than ``MAX_LATTICE_NODES`` nodes (then the shells serve every query).
 
     Attributes
     ----------
@@ -66,9 +105,12 @@ class VoxelGrid:
     cell_size : float
     shape : tuple of int
         Cells per axis.
+    has_lattice : bool
+        Whether the lattice table was built.
     """
 
-    def __init__(self, voxels: Any, cell_size: float = DEFAULT_CELL_SIZE) -> None:
+    def __init__(self, voxels: Any, cell_size: float = DEFAULT_CELL_SIZE,
+                 lattice: float | None = None) -> None:
         if not (isinstance(cell_size, int | float) and math.isfinite(cell_size)
                 and cell_size > 0.0):
             raise ValueError(f"cell_size must be a positive number of metres, got {cell_size!r}")
@@ -95,13 +137,47 @@ class VoxelGrid:
         if m:
             _nearest_kernels.build_grid(points, lo, self.cell_size, dims, self._cell_start,
                                         self._order, self._sorted)
+        self._lattice = _NO_LATTICE
+        if lattice is not None:
+            if not (isinstance(lattice, int | float) and math.isfinite(lattice)
+                    and lattice > 0.0):
+                raise ValueError(f"lattice must be a positive number of metres, got "
+                                 f"{lattice!r}")
+            if m:
+                self._lattice = self._build_lattice(points, lo, hi, float(lattice))
 
-    def search_arrays(self) -> tuple[F64, float, I64, I64, I64, F64, F64]:
-        """The grid as :func:`~workers.tracker._nearest_kernels.query_grid` takes it,
-        then the voxels: origin, cell size, cells per axis, cell starts, order,
-        sorted points, voxels (read-only use)."""
+    @staticmethod
+    def _build_lattice(points: F64, lo: F64, hi: F64,
+                       size: float) -> tuple[F64, I64, NDArray[np.int32], I64, F64]:
+        # The lowest corner is a node (every coordinate is one of the voxels' own), and the
+        # table is padded by the scan's radius, so a scan never leaves it.
+        pad = LATTICE_RADIUS
+        dims = np.rint((hi - lo) / size).astype(np.int64) + 1 + 2 * pad
+        if int(np.prod(dims)) > MAX_LATTICE_NODES:
+            return _NO_LATTICE
+        geometry = np.array([lo[0] - pad * size, lo[1] - pad * size, lo[2] - pad * size, size,
+                             0.0, float(pad)])
+        index = np.full(int(np.prod(dims)), -1, dtype=np.int32)
+        deviation = _nearest_kernels.build_lattice(points, geometry, dims, index)
+        if not 0.0 <= deviation <= MAX_LATTICE_DEVIATION * size:
+            return _NO_LATTICE
+        geometry[4] = deviation
+        offsets, norms = lattice_offsets(LATTICE_RADIUS)
+        deltas = (offsets[:, 0] * dims[1] + offsets[:, 1]) * dims[2] + offsets[:, 2]
+        return geometry, dims, index, np.ascontiguousarray(deltas, dtype=np.int64), norms
+
+    @property
+    def has_lattice(self) -> bool:
+        """Whether queries go through the lattice table (see the class docstring)."""
+        return len(self._lattice[2]) > 0
+
+    def search_arrays(self) -> tuple[Any, ...]:
+        """The grid as :func:`~workers.tracker._nearest_kernels.query_voxels` takes it:
+        origin, cell size, cells per axis, cell starts, order, sorted points, the voxels,
+        then the lattice table's geometry, node counts, table, offsets (as flat steps) and
+        their lengths (empty table: none); read-only use."""
         return (self._origin, self.cell_size, self._dims, self._cell_start, self._order,
-                self._sorted, self.voxels)
+                self._sorted, self.voxels, *self._lattice)
 
     @property
     def n_voxels(self) -> int:
@@ -173,9 +249,9 @@ class VoxelGrid:
         if m == 0 or len(q) == 0:
             return index, distance
         max_d2 = max_distance * max_distance if math.isfinite(max_distance) else math.inf
-        _nearest_kernels.query_grid(q, self._origin, self.cell_size, self._dims,
-                                    self._cell_start, self._order, self._sorted, mode,
-                                    mask_arr, classes_arr, compat_arr, max_d2, index, distance)
+        args: tuple[Any, ...] = (q, *self.search_arrays(), mode, mask_arr, classes_arr,
+                                 compat_arr, max_d2, index, distance)
+        _nearest_kernels.query_voxels(*args)
         return index, distance
 
 
@@ -185,4 +261,5 @@ def nearest_voxels(voxels: Any, queries: Any, cell_size: float = DEFAULT_CELL_SI
     return VoxelGrid(voxels, cell_size).nearest(queries, **kwargs)
 
 
-__all__ = ["DEFAULT_CELL_SIZE", "VoxelGrid", "nearest_voxels"]
+__all__ = ["DEFAULT_CELL_SIZE", "LATTICE_RADIUS", "MAX_LATTICE_DEVIATION", "MAX_LATTICE_NODES",
+           "VoxelGrid", "lattice_offsets", "nearest_voxels"]

@@ -168,7 +168,10 @@ class Objective:
         if not (max_distance > 0.0):
             raise ValueError(f"max_distance must be positive, got {max_distance}")
         self.model = model
-        self.grid = grid if grid is not None else VoxelGrid(voxels, cell_size=2.0 * voxel_size)
+        # A reconstruction's voxel centres sit on the lattice of its edge: the grid's lattice
+        # table answers the queries (the shells when they do not, same answers).
+        self.grid = grid if grid is not None else VoxelGrid(
+            voxels, cell_size=2.0 * voxel_size, lattice=voxel_size)
         self.voxel_size = float(voxel_size)
         self.max_distance = float(max_distance)
         if colour is not None:
