@@ -246,7 +246,8 @@ def query_voxels(queries: np.ndarray, origin: np.ndarray, cell: float, dims: np.
                    classes, compatible, max_d2, index_out, distance_out)
         return
     # The scan is written out here, not in a helper: as a function returning a tuple per
-    # query it ran five times slower (measured).
+    # query it ran five times slower, and the candidate test shared with _scan_cell as an
+    # inlined helper made both searches 1.5-2 times slower (measured).
     ox, oy, oz, size, deviation = (geometry[0], geometry[1], geometry[2], geometry[3],
                                    geometry[4])
     radius = geometry[5]

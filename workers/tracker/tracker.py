@@ -1922,7 +1922,6 @@ class Tracker:
         if count < s.proposal_min_voxels:
             return params, 0
         joints = self.model.joint_array(params)
-        down = -sk.rotation_matrix(params[sk.TORSO_R])[:, 2]
         for limb in LIMBS:
             if limb.name not in self._proposed_limbs:
                 continue
@@ -1935,18 +1934,10 @@ class Tracker:
                     cluster_fraction is None or limb.name not in s.proposal_limbs
                     or costs[limb.name] < costs[_partner(limb.name)]):
                 continue
-            is_leg = limb.name.endswith("leg")
-            side = 1.0 if limb.name[0] == "r" else -1.0
-            if is_leg:
-                # On contact both legs qualify: the own side keeps the right one from
-                # taking the left one's voxels (the legs swapped).
-                candidates = unexplained & self._side_of_body(voxels, params, side) if (
-                    by_contact) else unexplained
-            else:
-                candidates = unexplained & self._arm_candidates(voxels, voxel_size, params, side)
-            point, size = hull_target(joints, voxels, voxel_size, candidates, limb,
-                                      s.proposal_min_voxels, self._end_extent[limb.name],
-                                      down if is_leg else None)
+            # On contact both legs qualify: the own side keeps the right one from taking the
+            # left one's voxels (the legs swapped).
+            point, size = self._limb_cluster(voxels, voxel_size, params, joints, unexplained,
+                                             limb, own_side=by_contact)
             self.last_clusters[limb.name] = size
             if point is None:
                 continue
@@ -2258,14 +2249,25 @@ class Tracker:
         v = v[self._proposal_region(v, voxel_size, params, {limb.name for limb in arms})]
         unexplained = self.unexplained(v, voxel_size, params)
         joints = self.model.joint_array(params)
-        sizes = {}
-        for limb in arms:
-            side = 1.0 if limb.name[0] == "r" else -1.0
-            candidates = unexplained & self._arm_candidates(v, voxel_size, params, side)
-            sizes[limb.name] = hull_target(joints, v, voxel_size, candidates, limb,
-                                           self.settings.proposal_min_voxels,
-                                           self._end_extent[limb.name])[1]
-        return sizes
+        return {limb.name: self._limb_cluster(v, voxel_size, params, joints, unexplained,
+                                              limb)[1] for limb in arms}
+
+    def _limb_cluster(self, voxels: Any, voxel_size: float, params: F64, joints: F64,
+                      unexplained: NDArray[np.bool_], limb: Limb,
+                      own_side: bool = False) -> tuple[F64 | None, int]:
+        """:func:`hull_target` of the unexplained voxels ``limb`` could take: an arm's on
+        its side, outside the torso's box (:meth:`_arm_candidates`); a leg's all of them,
+        or with ``own_side`` those on its side of the body, searched down the torso."""
+        side = 1.0 if limb.name[0] == "r" else -1.0
+        down = None
+        if limb.name.endswith("leg"):
+            candidates = (unexplained & self._side_of_body(voxels, params, side) if own_side
+                          else unexplained)
+            down = -sk.rotation_matrix(params[sk.TORSO_R])[:, 2]
+        else:
+            candidates = unexplained & self._arm_candidates(voxels, voxel_size, params, side)
+        return hull_target(joints, voxels, voxel_size, candidates, limb,
+                           self.settings.proposal_min_voxels, self._end_extent[limb.name], down)
 
     def search_heading(self, objective: Objective, voxels: Any, voxel_size: float,
                        params: F64, cameras: Sequence[Camera]) -> tuple[F64, int]:
