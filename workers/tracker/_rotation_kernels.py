@@ -3,12 +3,17 @@ call them through :func:`workers.tracker.tracker.extrapolate_pose`,
 :func:`workers.tracker.tracker.mean_pose` and :func:`workers.tracker.tracker.rotation_step`,
 which validate shapes and dtypes).
 
-The same formulas as :func:`service.skeleton.rotation_matrix` (Rodrigues),
-:func:`service.skeleton.axis_angle` (the log map, angle in [0, pi], with the half-turn
-branch) and :func:`workers.tracker.tracker.nearest_rotation_vector` (the 2 pi chart nearest
-a reference), on 3-vectors and 3x3 matrices written out by hand. Why: the prediction and
-the output's moving average take 5 rotations of every pose through them every frame; as
-numpy calls on (3,) arrays they cost 4 ms per frame, most of it call overhead.
+Built on the model's own :func:`workers.tracker._kernels.rodrigues` and ``_matmul3``
+(``R^T`` is ``rodrigues(-r)``: the same numbers, transposed), with :func:`log_map`, the log
+map of :func:`service.skeleton.axis_angle` (angle in [0, pi] by acos, the half-turn axis
+signed by its largest component), and :func:`nearest_chart`, the 2 pi chart nearest a
+reference as :func:`workers.tracker.tracker.nearest_rotation_vector` takes it. Not the
+joint limits' ``_kernels._log_rotation``: at a half turn it signs the axis by the
+antisymmetric part, so it returns the other of the two vectors there, and the prediction
+and the average must give what the numpy code they replaced gave. Why kernels: the
+prediction and the output's moving average take 5 rotations of every pose through them
+every frame; as numpy calls on (3,) arrays they cost 4 ms per frame, most of it call
+overhead.
 
 ``starts`` holds the index of each axis-angle rotation's first parameter (three in a row).
 """
@@ -20,30 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-
-@njit(cache=True)
-def rodrigues(r: np.ndarray, out: np.ndarray) -> None:
-    """The rotation matrix (3, 3) of the axis-angle vector ``r`` (3,), radians, into ``out``."""
-    theta = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
-    if theta < 1e-12:
-        # First-order term keeps the map smooth through zero.
-        out[0, 0], out[0, 1], out[0, 2] = 1.0, -r[2], r[1]
-        out[1, 0], out[1, 1], out[1, 2] = r[2], 1.0, -r[0]
-        out[2, 0], out[2, 1], out[2, 2] = -r[1], r[0], 1.0
-        return
-    kx, ky, kz = r[0] / theta, r[1] / theta, r[2] / theta
-    s = math.sin(theta)
-    c = 1.0 - math.cos(theta)
-    # I + s K + c K^2 with K the cross-product matrix of the unit axis.
-    out[0, 0] = 1.0 + c * (-ky * ky - kz * kz)
-    out[0, 1] = -s * kz + c * kx * ky
-    out[0, 2] = s * ky + c * kx * kz
-    out[1, 0] = s * kz + c * kx * ky
-    out[1, 1] = 1.0 + c * (-kx * kx - kz * kz)
-    out[1, 2] = -s * kx + c * ky * kz
-    out[2, 0] = -s * ky + c * kx * kz
-    out[2, 1] = s * kx + c * ky * kz
-    out[2, 2] = 1.0 + c * (-kx * kx - ky * ky)
+from workers.tracker._kernels import _matmul3, rodrigues
 
 
 @njit(cache=True)
@@ -92,29 +74,16 @@ def nearest_chart(v: np.ndarray, ref: np.ndarray, out: np.ndarray) -> None:
     out[0], out[1], out[2] = ax * angle, ay * angle, az * angle
 
 
-@njit(cache=True)
-def _product(a: np.ndarray, a_transposed: bool, b: np.ndarray, b_transposed: bool,
-             out: np.ndarray) -> None:
-    """``out = op(a) @ op(b)`` for 3x3 matrices, op the transpose where asked."""
-    for i in range(3):
-        for j in range(3):
-            total = 0.0
-            for m in range(3):
-                x = a[m, i] if a_transposed else a[i, m]
-                y = b[j, m] if b_transposed else b[m, j]
-                total += x * y
-            out[i, j] = total
-
 
 @njit(cache=True)
 def rotation_step(before: np.ndarray, after: np.ndarray, out: np.ndarray) -> None:
     """``log(R_after R_before^T)`` (3,) of two axis-angle vectors (3,) into ``out``."""
     ra = np.empty((3, 3))
-    rb = np.empty((3, 3))
+    rb_t = np.empty((3, 3))
     prod = np.empty((3, 3))
-    rodrigues(after, ra)
-    rodrigues(before, rb)
-    _product(ra, False, rb, True, prod)
+    rodrigues(after[0], after[1], after[2], ra)
+    rodrigues(-before[0], -before[1], -before[2], rb_t)
+    _matmul3(ra, rb_t, prod)
     log_map(prod, out)
 
 
@@ -132,11 +101,9 @@ def extrapolate(current: np.ndarray, previous: np.ndarray, gains: np.ndarray,
     moved = np.empty(3)
     for s in starts:
         rotation_step(previous[s:s + 3], current[s:s + 3], step)
-        for i in range(3):
-            step[i] *= gains[s + i]
-        rodrigues(step, r_step)
-        rodrigues(current[s:s + 3], r_cur)
-        _product(r_step, False, r_cur, False, prod)
+        rodrigues(gains[s] * step[0], gains[s + 1] * step[1], gains[s + 2] * step[2], r_step)
+        rodrigues(current[s], current[s + 1], current[s + 2], r_cur)
+        _matmul3(r_step, r_cur, prod)
         log_map(prod, moved)
         nearest_chart(moved, current[s:s + 3], out[s:s + 3])
 
@@ -154,23 +121,24 @@ def mean_rotations(poses: np.ndarray, centre: int, starts: np.ndarray,
             total += poses[j, i]
         out[i] = total / k
     anchor = np.empty((3, 3))
+    anchor_t = np.empty((3, 3))
     r_i = np.empty((3, 3))
     prod = np.empty((3, 3))
     log = np.empty(3)
     delta = np.empty(3)
     mean = np.empty(3)
     for s in starts:
-        rodrigues(poses[centre, s:s + 3], anchor)
+        c = poses[centre, s:s + 3]
+        rodrigues(c[0], c[1], c[2], anchor)
+        rodrigues(-c[0], -c[1], -c[2], anchor_t)
         delta[:] = 0.0
         for j in range(k):
-            rodrigues(poses[j, s:s + 3], r_i)
-            _product(anchor, True, r_i, False, prod)
+            rodrigues(poses[j, s], poses[j, s + 1], poses[j, s + 2], r_i)
+            _matmul3(anchor_t, r_i, prod)
             log_map(prod, log)
             for i in range(3):
                 delta[i] += log[i]
-        for i in range(3):
-            delta[i] /= k
-        rodrigues(delta, r_i)
-        _product(anchor, False, r_i, False, prod)
+        rodrigues(delta[0] / k, delta[1] / k, delta[2] / k, r_i)
+        _matmul3(anchor, r_i, prod)
         log_map(prod, mean)
-        nearest_chart(mean, poses[centre, s:s + 3], out[s:s + 3])
+        nearest_chart(mean, c, out[s:s + 3])
