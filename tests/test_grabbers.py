@@ -536,9 +536,118 @@ def test_trigger_log_matches_frames_to_triggers() -> None:
     log.expire(1600)
     assert log.consecutive_timeouts == 1
     assert log.stats() == {"triggers": 6, "trigger_frames": 4, "trigger_timeouts": 2,
-                           "trigger_unmatched": 2, "trigger_pending": 0}
+                           "trigger_unmatched": 2, "trigger_pending": 0,
+                           "trigger_late_frames": 0}
     with pytest.raises(ValueError, match="timeout_ns"):
         TriggerLog("a", 0)
+
+
+def test_trigger_log_puts_a_late_frame_on_its_trigger_by_the_camera_counter() -> None:
+    """The case that failed CI: a frame more than a period late. By times it goes to the
+    next trigger and that trigger's own frame is discarded; by the counter both are right."""
+    from workers.grabber.trigger import TriggerLog
+
+    def run(counted: bool) -> tuple[list[int | None], dict[str, int]]:
+        log = TriggerLog("a", timeout_ns=100)
+        got = []
+        for index, fired, arrival in ((0, 0, 30), (1, 100, 230), (2, 200, 240), (3, 300, 320)):
+            log.fired(index, fired)
+            if index == 1:
+                continue  # frame 1 arrives after trigger 2 was fired
+            if index == 2:
+                got.append(log.match(230, 1 if counted else None))
+            got.append(log.match(arrival, index if counted else None))
+        return got, log.stats()
+
+    by_times, stats = run(False)
+    assert by_times == [0, 2, None, 3]
+    assert (stats["trigger_timeouts"], stats["trigger_unmatched"]) == (1, 1)
+    by_counter, stats = run(True)
+    assert by_counter == [0, 1, 2, 3]
+    assert (stats["trigger_timeouts"], stats["trigger_unmatched"],
+            stats["trigger_late_frames"]) == (0, 0, 1)
+
+
+def test_trigger_log_counter_lost_frames_resets_and_limits() -> None:
+    from workers.grabber.trigger import LATE_LIMIT_NS, TriggerLog
+
+    log = TriggerLog("a", timeout_ns=100)
+    for i in range(4):
+        log.fired(i, 100 * i)
+    assert log.match(10, 7) == 0  # the first frame: by time (the counter's origin is free)
+    # Frames 1 and 2 lost on the way: the counter skips them, their triggers time out.
+    assert log.match(350, 10) == 3
+    assert log.timeouts == 2 and log.pending == 0
+    # The camera's counter went back (it was reset): the time rule decides.
+    log.fired(4, 400)
+    assert log.match(420, 0) == 4
+    log.fired(5, 500)
+    assert log.match(520, 1) == 5  # counted on from the reset
+    # A counter naming a trigger not fired yet (a frame the clock did not ask for): by time.
+    log.fired(6, 600)
+    assert log.match(610, 3) == 6
+    assert log.match(620, 4) is None and log.unmatched == 1
+    # A late frame is claimed by its counter only up to LATE_LIMIT_NS; idle expiry keeps
+    # a trigger that long once the camera is known to count.
+    log.fired(7, 700)
+    log.expire(700 + LATE_LIMIT_NS - 1)
+    assert log.pending == 1
+    log.expire(700 + LATE_LIMIT_NS)
+    assert log.pending == 0 and log.timeouts == 3
+
+
+def test_trigger_log_counter_recovers_from_a_trigger_the_camera_ignored() -> None:
+    """An ignored trigger is the one case the counter gets wrong: the next frames each look
+    late by a period. After RESYNC_AFTER of them the time rule puts the count back."""
+    from workers.grabber.trigger import RESYNC_AFTER, TriggerLog
+
+    log = TriggerLog("a", timeout_ns=100)
+    got = []
+    counter = 0
+    for i in range(10):
+        log.fired(i, 100 * i)
+        if i == 2:
+            continue  # ignored: no frame, the counter does not move
+        got.append((log.match(100 * i + 20, counter), i))
+        counter += 1
+    wrong = [truth for label, truth in got if label != truth]
+    assert wrong == [3, 4]  # put one early, then resynchronised
+    assert RESYNC_AFTER == 3 and got[-1] == (9, 9)
+    assert log.stats()["trigger_late_frames"] == RESYNC_AFTER - 1
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.integers(0, 99), st.booleans()),
+                min_size=1, max_size=40))
+def test_trigger_log_with_a_counter_labels_late_and_lost_frames_right(
+        frames: list[tuple[bool, int, bool]]) -> None:
+    """Triggers every 100 ns, every one answered by the camera (its counter moves), some
+    frames lost on the way, some held up by one to two periods (never more than
+    ``RESYNC_AFTER - 1`` delivered late in a row; the first delivered frame, the counter's
+    origin, in time): every delivered frame gets its own trigger's index."""
+    from workers.grabber.trigger import RESYNC_AFTER, TriggerLog
+
+    log = TriggerLog("a", timeout_ns=100)
+    events = []
+    late_run = 0
+    first = True
+    last_arrival = 0
+    for i, (delivered, latency, held) in enumerate(frames):
+        events.append((100 * i, 0, "fire", i))
+        late = held and not first and late_run < RESYNC_AFTER - 1
+        if delivered:
+            # Delivery is in order: a frame behind a late one comes with it, less than a
+            # period after its own trigger.
+            last_arrival = max(100 * i + latency + (100 if late else 0), last_arrival)
+            events.append((last_arrival, 1, "frame", i))
+            late_run = late_run + 1 if late else 0
+            first = False
+    matched = [(log.match(t, i) if kind == "frame" else log.fired(i, t), i, kind)
+               for t, _, kind, i in sorted(events)]
+    assert all(got == truth for got, truth, kind in matched if kind == "frame")
+    assert log.unmatched == 0
+    assert log.late_frames == sum(1 for t, _, kind, i in events
+                                  if kind == "frame" and t - 100 * i >= 100)
 
 
 @settings(max_examples=60, deadline=None)

@@ -13,8 +13,9 @@ spread-arms pose: the test asserts what must hold whatever the images show. The 
 live; its grabber is killed with SIGKILL once frames flow, restarted by the supervisor,
 opens the camera again (which the dead process left acquiring) and goes on from the next
 trigger index; then SIGINT: exit status 130, every worker gone, as many frames as
-triggers (none timed out, none unmatched), poses.jsonl with one line per trigger index
-from 0 in order (frames before and after the restart through segmentation and
+triggers (none timed out, none unmatched: a frame that comes late under load keeps its
+trigger by the camera's frame counter, docs/grabbers.md), poses.jsonl with one line per
+trigger index from 0 in order (frames before and after the restart through segmentation and
 reconstruction: none discarded as late), capture times from the camera, and, with
 ``--record-take``, the restarted grabber's frames as a take, consecutive camera frame ids.
 (A free-run case would add nothing: the same path without the trigger clock, and

@@ -27,8 +27,10 @@ queue is full the oldest frame is dropped and counted.
 Software trigger: the cameras with ``trigger = "software"`` are fired by one trigger clock
 (:class:`workers.grabber.trigger.SoftwareTrigger`) at their ``fps``, all together; a frame's
 ``seq`` is the index of the trigger it answers, so the sets match by ``seq`` downstream as
-with a hardware trigger. Triggers without a frame (``trigger_timeouts``) and frames without
-a trigger (``trigger_unmatched``) are counted in the stats.
+with a hardware trigger (matched by the camera's frame counter where it has one, else by
+times). Triggers without a frame (``trigger_timeouts``), frames without a trigger
+(``trigger_unmatched``) and frames the counter put on their trigger although they came late
+(``trigger_late_frames``) are counted in the stats.
 
 Resuming after a crash (under a supervisor, which sets ``HULLTRACK_RUN_DIR``): the index of
 every frame is written to ``RUN_DIR/progress-<cameras>`` (:class:`SentFrames`) *before* the
@@ -404,7 +406,9 @@ class _CameraThread(threading.Thread):
                             raise RuntimeError(f"[cameras.{self.source.camera}]: answered "
                                                f"none of its last {missed} software triggers")
                         continue
-                    index = self.trigger_log.match(frame.t_ns)
+                    # The source's seq counts the camera's frames where it has a counter.
+                    index = self.trigger_log.match(
+                        frame.t_ns, frame.seq if frame.frame_id is not None else None)
                     if index is None:
                         continue
                     frame = dataclasses.replace(frame, seq=index)
@@ -635,7 +639,8 @@ def _finish_triggers(trigger: Any) -> None:
     s = trigger.stats()
     log("grabber", f"software trigger: {s['triggers']} triggers, {s['trigger_frames']} "
         f"frames, {s['trigger_timeouts']} timeouts, {s['trigger_unmatched']} unmatched, "
-        f"{s['trigger_pending']} pending, {s['trigger_late']} late")
+        f"{s['trigger_pending']} pending, {s['trigger_late']} late, "
+        f"{s['trigger_late_frames']} late frames")
 
 
 __all__ = ["TakeRecorder", "main"]

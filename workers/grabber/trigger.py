@@ -7,15 +7,27 @@ other, microseconds apart), so frames of one trigger show the same instant and c
 same ``seq`` = *i*, the key by which the sets are matched downstream as for hardware
 triggers (:mod:`workers.grabber.sync`, which the reconstruction worker uses).
 
-Which trigger a frame answers is decided per camera by :class:`TriggerLog`, from times only
-(a camera that ignores a trigger does not advance its frame counter, so frame ids cannot
-tell): a frame arriving at ``t`` belongs to the oldest trigger still waiting that was fired
-at or before ``t`` and less than ``timeout`` before it. A trigger older than that without a
-frame is a *timeout* (counted; its set goes on without the camera, or is dropped, by the
-``[sync]`` rules); a frame with no such trigger is *unmatched* (counted and discarded). With
-the timeout at most one trigger period (the default), a missed trigger never shifts the
-following frames onto the wrong index: the camera must answer within a period, i.e. be
-triggered at a rate it can follow.
+Which trigger a frame answers is decided per camera by :class:`TriggerLog`. Without a frame
+counter it goes by times only: a frame arriving at ``t`` belongs to the oldest trigger still
+waiting that was fired at or before ``t`` and less than ``timeout`` before it. A trigger
+older than that without a frame is a *timeout* (counted; its set goes on without the
+camera, or is dropped, by the ``[sync]`` rules); a frame with no such trigger is *unmatched*
+(counted and discarded). With the timeout at most one trigger period (the default), a
+trigger the camera ignored never shifts the following frames onto the wrong index.
+
+Times alone put a frame that comes more than a period late (a busy host: the stream thread
+or the camera's delivery held up) on the *next* trigger, and discard that trigger's own
+frame as unmatched -- at 30 frames/s a 34 ms hiccup. Cameras that count their frames (the
+GigE Vision block id, unwrapped: the frame's ``seq`` from the source) say how many frames
+they took since the last matched one, so with a counter a frame goes to the trigger that
+many indices after the last matched frame's, if that trigger was fired before the frame
+arrived and less than :data:`LATE_LIMIT_NS` ago; the triggers it passes over are timeouts
+(their frames were lost on the way). The one thing a counter cannot tell is a trigger the
+camera ignored (triggered faster than it can follow): the counter then puts the following
+frames one index too early, each of them more than ``timeout`` after its trigger. After
+:data:`RESYNC_AFTER` such late frames in a row the time rule decides the frame again, which
+puts the count back on the right index. Where the counter gives no answer (it went back, or
+names a trigger not fired yet) the time rule decides.
 
 The clock and the sleep are injected, so the matching is unit-tested without waiting.
 """
@@ -28,6 +40,13 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
+#: How late a frame may come and still be put on its trigger by the camera's frame counter.
+LATE_LIMIT_NS = 1_000_000_000
+#: Frames put on a trigger by the counter more than the timeout late, in a row, after which
+#: the counter's offset is taken to be wrong (the camera ignored a trigger) and the time rule
+#: decides.
+RESYNC_AFTER = 3
+
 
 class TriggerLog:
     """The software triggers sent to one camera, and which of them its frames answer.
@@ -39,7 +58,8 @@ class TriggerLog:
     ----------
     camera : str
     timeout_ns : int
-        How long after its trigger a frame may arrive, nanoseconds.
+        How long after its trigger a frame may arrive for the time rule, nanoseconds (a
+        frame with a counter: up to :data:`LATE_LIMIT_NS`, see the module docstring).
     """
 
     def __init__(self, camera: str, timeout_ns: int) -> None:
@@ -52,6 +72,11 @@ class TriggerLog:
         self.fired_count = self.matched = self.timeouts = self.unmatched = 0
         #: Timeouts since the last frame: a camera that answers nothing any more.
         self.consecutive_timeouts = 0
+        #: Frames the counter put on a trigger although they came more than the timeout late.
+        self.late_frames = 0
+        self._last: tuple[int, int] | None = None  # (camera counter, trigger index) matched
+        self._late_run = 0
+        self._counted = False
 
     def fired(self, index: int, t_ns: int) -> None:
         """Trigger ``index`` was (is about to be) sent at ``t_ns`` (``time.time_ns()`` clock)."""
@@ -59,25 +84,70 @@ class TriggerLog:
             self._waiting.append((int(index), int(t_ns)))
             self.fired_count += 1
 
-    def _expire(self, now_ns: int) -> None:
-        while self._waiting and now_ns - self._waiting[0][1] >= self.timeout_ns:
+    def _expire(self, now_ns: int, older_than_ns: int) -> None:
+        while self._waiting and now_ns - self._waiting[0][1] >= older_than_ns:
             self._waiting.popleft()
             self.timeouts += 1
             self.consecutive_timeouts += 1
 
+    def _hold_ns(self) -> int:
+        # With a counter a late frame can still claim its trigger: keep it that long.
+        return max(self.timeout_ns, LATE_LIMIT_NS) if self._counted else self.timeout_ns
+
     def expire(self, now_ns: int) -> None:
         """Count the triggers that can no longer get a frame at ``now_ns`` as timeouts."""
         with self._lock:
-            self._expire(now_ns)
+            self._expire(now_ns, self._hold_ns())
 
-    def match(self, arrival_ns: int) -> int | None:
-        """The trigger index of a frame that arrived at ``arrival_ns``; None: unmatched."""
+    def _take(self, index: int, counter: int | None) -> int:
+        while self._waiting[0][0] != index:
+            self._waiting.popleft()
+            self.timeouts += 1
+        self._waiting.popleft()
+        self.matched += 1
+        self.consecutive_timeouts = 0
+        if counter is not None:
+            self._last = (counter, index)
+        return index
+
+    def _by_counter(self, arrival_ns: int, counter: int) -> int | None:
+        if self._last is None or counter <= self._last[0]:
+            return None
+        index = self._last[1] + counter - self._last[0]
+        fired = next((t for i, t in self._waiting if i == index), None)
+        if fired is None or fired > arrival_ns:
+            return None
+        if arrival_ns - fired < self.timeout_ns:
+            self._late_run = 0
+        elif self._late_run + 1 >= RESYNC_AFTER:
+            self._late_run = 0
+            return None
+        else:
+            self._late_run += 1
+            self.late_frames += 1
+        return self._take(index, counter)
+
+    def match(self, arrival_ns: int, counter: int | None = None) -> int | None:
+        """The trigger index of a frame; None: unmatched.
+
+        Parameters
+        ----------
+        arrival_ns : int
+            When the frame arrived (``time.time_ns()`` clock).
+        counter : int, optional
+            The camera's frame count (increasing by one per frame the camera took, lost
+            ones included), where it has one.
+        """
         with self._lock:
-            self._expire(arrival_ns)
+            if counter is not None:
+                self._counted = True
+                self._expire(arrival_ns, self._hold_ns())
+                index = self._by_counter(arrival_ns, int(counter))
+                if index is not None:
+                    return index
+            self._expire(arrival_ns, self.timeout_ns)
             if self._waiting and self._waiting[0][1] <= arrival_ns:
-                self.matched += 1
-                self.consecutive_timeouts = 0
-                return self._waiting.popleft()[0]
+                return self._take(self._waiting[0][0], counter)
             self.unmatched += 1
             return None
 
@@ -89,11 +159,13 @@ class TriggerLog:
 
     def stats(self) -> dict[str, int]:
         """``triggers`` (fired), ``trigger_frames`` (matched), ``trigger_timeouts``,
-        ``trigger_unmatched``, ``trigger_pending``."""
+        ``trigger_unmatched``, ``trigger_pending``, ``trigger_late_frames`` (matched by the
+        counter more than the timeout late)."""
         with self._lock:
             return {"triggers": self.fired_count, "trigger_frames": self.matched,
                     "trigger_timeouts": self.timeouts, "trigger_unmatched": self.unmatched,
-                    "trigger_pending": len(self._waiting)}
+                    "trigger_pending": len(self._waiting),
+                    "trigger_late_frames": self.late_frames}
 
 
 class SoftwareTrigger:
