@@ -222,6 +222,12 @@ def test_part_scoring_equals_drawing_the_whole_mesh(model: BodyModel) -> None:
         pose[arm.free] += rng.uniform(-1.2, 1.2, size=arm.free.sum())
         offsets.add(drawn.mismatch(pose) - windowed.mismatch(pose))
     assert len(offsets) == 1 and offsets.pop() > 0
+    # A pose scored before is answered from memory, the same as a fresh instance's count.
+    pose = params.copy()
+    pose[arm.free] += 0.3
+    first = windowed.mismatch(pose)
+    fresh = PartSilhouette(silhouettes, model, params, drawn.split, (shoulder, 1.0))
+    assert windowed.mismatch(pose.copy()) == first == fresh.mismatch(pose)
     with pytest.raises(ValueError, match="one flag per vertex"):
         FaceSplit.of(model, np.zeros(3, dtype=bool))
 
@@ -293,6 +299,26 @@ def test_tracker_warm_up_draws_silhouettes(monkeypatch: pytest.MonkeyPatch) -> N
     assert drawn == []
     warm_up(PipelineSettings(), VOXEL, Rig(ring()))
     assert drawn and set(drawn) == {4}
+
+
+def test_tracker_keeps_a_limb_silhouette_while_the_hull_stays(model: BodyModel) -> None:
+    # The hull proposals and then the twist starts score a limb at the same pose: drawn
+    # once. A new hull (the next frame's) draws again.
+    from workers.tracker.tracker import Tracker
+
+    params = sk.spread_arms_params((0.0, 0.0, 0.0))
+    tracker = Tracker(model, params, rng=np.random.default_rng(0))
+    cells = np.unique(np.floor(model.skin(params) / VOXEL).astype(np.int64), axis=0)
+    voxels = (cells + 0.5) * VOXEL
+    arm, other = LIMBS[0], LIMBS[1]
+    first = tracker._limb_silhouette(voxels, VOXEL, ring(), params, arm)
+    assert tracker._limb_silhouette(voxels, VOXEL, ring(), params.copy(), arm) is first
+    moved = params.copy()
+    moved[arm.free] += 0.2
+    assert tracker._limb_silhouette(voxels, VOXEL, ring(), moved, arm) is not first
+    assert tracker._limb_silhouette(voxels, VOXEL, ring(), params, other) is not first
+    again = tracker._limb_silhouette(voxels.copy(), VOXEL, ring(), params, arm)
+    assert again is not first and again.mismatch(moved) == first.mismatch(moved)
 
 
 def test_tracker_warm_up_runs_the_arm_cluster_trigger(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -16,28 +16,36 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+# ``inline="always"``: inlined at numba's IR level the helpers let LLVM see through the
+# returned tuple; called, they made the kernels 1.6 times slower (measured, 24k faces).
+@njit(cache=True, inline="always")
 def _triangle(pixels: np.ndarray, faces: np.ndarray, f: int, window: np.ndarray,
               one_sided: bool) -> tuple[bool, float, float, float, float, float, float, float,
                                         int, int, int, int]:
-    """Face ``f``'s corners, 1 / signed area and pixel box in the window (first: draw it?)."""
+    """Face ``f``'s corners, 1 / signed area and pixel box in the window (first: draw it?).
+
+    Not drawn: a zero or NaN area, a corner not finite, a back face when ``one_sided``, a
+    box without a pixel centre in the window.
+    """
     a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
     x0, y0 = pixels[a, 0], pixels[a, 1]
     x1, y1 = pixels[b, 0], pixels[b, 1]
     x2, y2 = pixels[c, 0], pixels[c, 1]
     area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-    draw = (math.isfinite(x0 + y0) and math.isfinite(x1 + y1) and math.isfinite(x2 + y2)
-            and area != 0.0 and not (one_sided and area < 0.0))
-    if not draw:
+    # The area test first: with one side drawn it turns half the faces away.
+    if not (area > 0.0 or (not one_sided and area < 0.0)) or not (
+            math.isfinite(x0 + y0) and math.isfinite(x1 + y1) and math.isfinite(x2 + y2)):
         return False, x0, y0, x1, y1, x2, y2, 0.0, 0, -1, 0, -1
-    return (True, x0, y0, x1, y1, x2, y2, 1.0 / area,
-            max(math.ceil(min(x0, min(x1, x2))), window[0]),
-            min(math.floor(max(x0, max(x1, x2))), window[1]),
-            max(math.ceil(min(y0, min(y1, y2))), window[2]),
-            min(math.floor(max(y0, max(y1, y2))), window[3]))
+    lo_x = max(math.ceil(min(x0, min(x1, x2))), window[0])
+    hi_x = min(math.floor(max(x0, max(x1, x2))), window[1])
+    lo_y = max(math.ceil(min(y0, min(y1, y2))), window[2])
+    hi_y = min(math.floor(max(y0, max(y1, y2))), window[3])
+    if lo_x > hi_x or lo_y > hi_y:
+        return False, x0, y0, x1, y1, x2, y2, 0.0, 0, -1, 0, -1
+    return True, x0, y0, x1, y1, x2, y2, 1.0 / area, lo_x, hi_x, lo_y, hi_y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _covers(x0: float, y0: float, x1: float, y1: float, x2: float, y2: float, inv: float,
             x: float, y: float) -> bool:
     """Whether (x, y) lies in the triangle (edges included): its barycentric weights."""

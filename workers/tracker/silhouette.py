@@ -380,6 +380,7 @@ class PartSilhouette:
                                                                           window))
         self._visited = [np.zeros_like(view.mask) for view in self.views]
         self._stack = np.empty(max(view.mask.size for view in self.views), dtype=np.int64)
+        self._scores: dict[bytes, int] = {}
 
     def mismatch(self, params: Any) -> int:
         """Pixels, summed over the views (and windows), where the drawn model and the
@@ -387,8 +388,17 @@ class PartSilhouette:
 
         Only the moving faces are drawn: the fixed faces' mismatch was counted once, and
         the moving ones change it pixel by pixel where they cover what those leave open.
+        A pose scored before is answered from memory.
         """
-        points = self.model.skin(np.asarray(params, dtype=np.float64), self.split.vertex_ids)
+        p = np.asarray(params, dtype=np.float64)
+        key = p.tobytes()
+        score = self._scores.get(key)
+        if score is None:
+            score = self._scores[key] = self._mismatch(p)
+        return score
+
+    def _mismatch(self, params: F64) -> int:
+        points = self.model.skin(params, self.split.vertex_ids)
         return self._base_mismatch + sum(
             int(_silhouette_kernels.mismatch_change(base, view.pixels(points),
                                                     self.split.moving_faces, view.mask,

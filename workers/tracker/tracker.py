@@ -1517,6 +1517,9 @@ class Tracker:
         self._splits: dict[tuple[int, str], FaceSplit] = {}
         self._silhouette_models: dict[float, BodyModel] = {}
         self._frame_views: tuple[Any, float, tuple[SilhouetteView, ...]] | None = None
+        # The searches' silhouettes of the frame's hull by limb and pose: the twist starts
+        # often score the limb at the pose a hull proposal just scored it at.
+        self._frame_silhouettes: dict[tuple[str, bytes], PartSilhouette] = {}
         self._normals: dict[int, F64] = {}
         deterministic = s.optimizer == "lm" or s.sampling == "deterministic"
         self.sampler: Sampler = (DeterministicSampler(model, s.rules) if deterministic
@@ -2328,16 +2331,22 @@ class Tracker:
             chosen = spread_cameras(cameras, self.settings.silhouette_cameras)
             cached = self._frame_views = (voxels, voxel_size, hull_silhouettes(
                 chosen, voxels, voxel_size, self.settings.silhouette_width))
+            self._frame_silhouettes.clear()
         return cached[2]
 
     def _limb_silhouette(self, voxels: Any, voxel_size: float, cameras: Sequence[Camera],
                          params: F64, limb: Limb) -> PartSilhouette:
         """Scores of poses of ``limb`` (its own parameters changed from ``params``) against
-        the hull's projection into ``cameras``."""
-        return PartSilhouette(self._views(voxels, voxel_size, cameras),
-                              self.silhouette_model(voxel_size), params,
-                              self._face_split(limb, voxel_size),
-                              self._limb_sphere(params, limb, voxel_size))
+        the hull's projection into ``cameras`` (one per limb and pose while the hull
+        stays the same)."""
+        views = self._views(voxels, voxel_size, cameras)
+        key = (limb.name, np.asarray(params, dtype=np.float64).tobytes())
+        drawn = self._frame_silhouettes.get(key)
+        if drawn is None:
+            drawn = self._frame_silhouettes[key] = PartSilhouette(
+                views, self.silhouette_model(voxel_size), params,
+                self._face_split(limb, voxel_size), self._limb_sphere(params, limb, voxel_size))
+        return drawn
 
     def _limb_sphere(self, params: F64, limb: Limb, voxel_size: float) -> tuple[F64, float]:
         """A sphere about the limb's root holding its surface in any pose of its own
