@@ -457,10 +457,29 @@ def test_nearest_rotation_vector_keeps_the_rotation_and_takes_the_closest_chart(
         brute = min((axis * (theta + 2.0 * math.pi * k) for k in range(-3, 4)),
                     key=lambda c: float(np.sum((c - ref) ** 2)))
         np.testing.assert_allclose(got, brute, atol=1e-12)
+        np.testing.assert_allclose(got, _nearest_chart_reference(axis * theta, ref), atol=1e-12)
     # The identity next to a reference near a full turn stays near it.
     near_turn = np.array([0.0, 0.0, 2.0 * math.pi - 0.01])
     np.testing.assert_allclose(nearest_rotation_vector(np.zeros(3), near_turn),
                                [0.0, 0.0, 2.0 * math.pi], atol=1e-12)
+    np.testing.assert_array_equal(nearest_rotation_vector(np.zeros(3), np.zeros(3)), 0.0)
+    with pytest.raises(ValueError, match="shape"):
+        nearest_rotation_vector(np.zeros(3), np.zeros(4))
+
+
+def _nearest_chart_reference(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Slow and plain: the vectors lie on the axis' line, 2 pi apart; the nearest is the one
+    whose position along the line is nearest the reference's projection onto it."""
+    theta = float(np.linalg.norm(v))
+    if theta > 1e-12:
+        axis = v / theta
+    else:
+        r = float(np.linalg.norm(ref))
+        if r < 1e-12:
+            return v.copy()
+        axis, theta = ref / r, 0.0
+    k = round((float(axis @ ref) - theta) / (2.0 * math.pi))
+    return np.asarray(axis * (theta + 2.0 * math.pi * k), dtype=np.float64)
 
 
 def _rotation_step_reference(before: np.ndarray, after: np.ndarray) -> np.ndarray:
@@ -472,7 +491,7 @@ def _extrapolate_reference(cur: np.ndarray, prev: np.ndarray, g: np.ndarray) -> 
     out = cur + g * (cur - prev)
     for part in ROTATION_SLICES:
         step = g[part] * _rotation_step_reference(prev[part], cur[part])
-        out[part] = nearest_rotation_vector(
+        out[part] = _nearest_chart_reference(
             sk.axis_angle(sk.rotation_matrix(step) @ sk.rotation_matrix(cur[part])), cur[part])
     return out
 
@@ -483,7 +502,7 @@ def _mean_pose_reference(p: np.ndarray, centre: int) -> np.ndarray:
         anchor = sk.rotation_matrix(p[centre, part])
         delta = np.mean([sk.axis_angle(anchor.T @ sk.rotation_matrix(q[part])) for q in p],
                         axis=0)
-        out[part] = nearest_rotation_vector(
+        out[part] = _nearest_chart_reference(
             sk.axis_angle(anchor @ sk.rotation_matrix(delta)), p[centre, part])
     return out
 

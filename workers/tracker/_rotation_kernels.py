@@ -1,13 +1,13 @@
 """Numba kernels of the tracker's rotation-group arithmetic on parameter vectors (private:
 call them through :func:`workers.tracker.tracker.extrapolate_pose`,
-:func:`workers.tracker.tracker.mean_pose` and :func:`workers.tracker.tracker.rotation_step`,
-which validate shapes and dtypes).
+:func:`workers.tracker.tracker.mean_pose`, :func:`workers.tracker.tracker.rotation_step` and
+:func:`workers.tracker.tracker.nearest_rotation_vector`, which validate shapes and dtypes).
 
 Built on the model's own :func:`workers.tracker._kernels.rodrigues` and ``_matmul3``
 (``R^T`` is ``rodrigues(-r)``: the same numbers, transposed), with :func:`log_map`, the log
 map of :func:`service.skeleton.axis_angle` (angle in [0, pi] by acos, the half-turn axis
 signed by its largest component), and :func:`nearest_chart`, the 2 pi chart nearest a
-reference as :func:`workers.tracker.tracker.nearest_rotation_vector` takes it. Not the
+reference (the tests hold the plain numpy version as its reference). Not the
 joint limits' ``_kernels._log_rotation``: at a half turn it signs the axis by the
 antisymmetric part, so it returns the other of the two vectors there, and the prediction
 and the average must give what the numpy code they replaced gave. Why kernels: the
@@ -72,7 +72,6 @@ def nearest_chart(v: np.ndarray, ref: np.ndarray, out: np.ndarray) -> None:
     k = np.rint((ax * ref[0] + ay * ref[1] + az * ref[2] - theta) / (2.0 * math.pi))
     angle = theta + 2.0 * math.pi * k
     out[0], out[1], out[2] = ax * angle, ay * angle, az * angle
-
 
 
 @njit(cache=True)

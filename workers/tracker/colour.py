@@ -52,12 +52,17 @@ _BGR_TO_YUV = np.array([
 ])
 
 
-def bgr_to_yuv(colours: Any) -> F64:
-    """YUV (N, 3) grey levels of BGR colours (N, 3) (0..255)."""
-    c = np.asarray(colours, dtype=np.float64)
+def _colour_rows(colours: Any, dtype: Any = None) -> NDArray[Any]:
+    """``colours`` as an (N, 3) array (of ``dtype`` if given); ValueError otherwise."""
+    c = np.asarray(colours, dtype=dtype)
     if c.ndim != 2 or c.shape[1] != 3:
         raise ValueError(f"colours must have shape (N, 3), got {c.shape}")
-    return np.asarray(c @ _BGR_TO_YUV.T)
+    return c
+
+
+def bgr_to_yuv(colours: Any) -> F64:
+    """YUV (N, 3) grey levels of BGR colours (N, 3) (0..255)."""
+    return np.asarray(_colour_rows(colours, np.float64) @ _BGR_TO_YUV.T)
 
 
 def kmeans(points: F64, k: int, rng: np.random.Generator,
@@ -227,9 +232,7 @@ class ColourModel:
     def selection(self, voxel_colours: Any) -> ColourSelection:
         """Which voxels (M, 3 BGR, 0..255) each cluster may match: squared Mahalanobis
         distance (:meth:`mahalanobis2`) below ``threshold``, in one kernel pass."""
-        bgr = np.asarray(voxel_colours)
-        if bgr.ndim != 2 or bgr.shape[1] != 3:
-            raise ValueError(f"colours must have shape (N, 3), got {bgr.shape}")
+        bgr = _colour_rows(voxel_colours)
         if bgr.dtype != np.uint8:
             bgr = bgr.astype(np.float64)
         compatible = np.empty((len(bgr), self.means.shape[0]), dtype=np.bool_)

@@ -1319,6 +1319,19 @@ ROTATION_SLICES: tuple[slice, ...] = (sk.TORSO_R, sk.L_SHOULDER, sk.R_SHOULDER, 
 ROTATION_STARTS = np.array([part.start for part in ROTATION_SLICES], dtype=np.int64)
 
 
+def _vector_pair(kernel: Callable[[F64, F64, F64], None], first: Any, second: Any,
+                 names: str) -> F64:
+    """``kernel(first, second, out)`` on two (3,) vectors (ValueError naming ``names``
+    otherwise); returns ``out`` (3,)."""
+    a = np.ascontiguousarray(first, dtype=np.float64)
+    b = np.ascontiguousarray(second, dtype=np.float64)
+    if a.shape != (3,) or b.shape != (3,):
+        raise ValueError(f"{names} must have shape (3,), got {a.shape} and {b.shape}")
+    out = np.empty(3)
+    kernel(a, b, out)
+    return out
+
+
 def nearest_rotation_vector(rvec: Any, reference: Any) -> F64:
     """The axis-angle vector (3,) of ``rvec``'s rotation that lies closest to ``reference``.
 
@@ -1327,20 +1340,7 @@ def nearest_rotation_vector(rvec: Any, reference: Any) -> F64:
     past a half turn, so a rotation computed afresh (a log map, angle in [0, pi]) is put
     back into the chart its neighbours use.
     """
-    v = np.asarray(rvec, dtype=np.float64)
-    ref = np.asarray(reference, dtype=np.float64)
-    theta = float(np.linalg.norm(v))
-    if theta > 1e-12:
-        axis = v / theta
-    else:
-        r = float(np.linalg.norm(ref))
-        if r < 1e-12:
-            return v.copy()
-        axis, theta = ref / r, 0.0
-    # The vectors lie on the axis' line, 2 pi apart: the nearest is the one whose
-    # position along the line is nearest the reference's projection onto it.
-    k = round((float(axis @ ref) - theta) / (2.0 * math.pi))
-    return np.asarray(axis * (theta + 2.0 * math.pi * k), dtype=np.float64)
+    return _vector_pair(_rotation_kernels.nearest_chart, rvec, reference, "rvec and reference")
 
 
 def mean_pose(poses: Any, centre: int) -> F64:
@@ -1384,14 +1384,7 @@ def rotation_step(before: Any, after: Any) -> F64:
     """The rotation (3,) from one axis-angle vector's rotation to the next's, in the parent's
     frame: ``log(R_after R_before^T)``, radians (for the torso the world's axes, so a turn
     about the vertical is the z component whatever the chart of either vector)."""
-    a = np.asarray(before, dtype=np.float64)
-    b = np.asarray(after, dtype=np.float64)
-    if a.shape != (3,) or b.shape != (3,):
-        raise ValueError(f"before and after must have shape (3,), got {a.shape} and "
-                         f"{b.shape}")
-    out = np.empty(3)
-    _rotation_kernels.rotation_step(np.ascontiguousarray(a), np.ascontiguousarray(b), out)
-    return out
+    return _vector_pair(_rotation_kernels.rotation_step, before, after, "before and after")
 
 
 def extrapolate_pose(current: Any, previous: Any, gains: Any) -> F64:
