@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from workers.tracker.init import NoSpreadPose
+from workers.tracker.init import FramesFit, NoSpreadPose
 from workers.tracker.pipeline import FrameTracker, PipelineSettings
 from workers.tracker.tracker import TrackerSettings
 
@@ -355,8 +355,121 @@ def test_a_known_body_is_tracked_without_refits() -> None:
     legs = FrameTracker(settings, 0.02, n_cameras=4)
     legs.push(0, 0, _hull(spread_arms_params((0.1, 0.2, 0.0))))
     assert legs.refit_mode == "legs" and legs.learnt_body is None
-    legs.refit_frame = 40
+    legs.legs_refit_frame = 40
     assert legs.learnt_body is legs.model and legs.model is not None
+
+
+def test_a_dense_rig_hands_on_the_body_of_a_taken_legs_refit(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # An 8-camera rig whose initialisation kept the table's legs on a subject with legs 8 %
+    # longer (what a hull with ghost volume at the crotch does to CMU subjects; a perfect
+    # hull shows the crotch, so the initialisation is replaced by one that returns the table's
+    # model). The full refit is replaced by one that finds nothing, so that the real legs'
+    # refit after it has the split to find. Its body goes to a second pass; the full
+    # refit's alone does not.
+    from service.skeleton import spread_arms_params
+    from workers.tracker import pipeline
+    from workers.tracker.init import Initialisation, measure_hull
+    from workers.tracker.model import BodyModel
+
+    table = BodyModel().dims
+    leg = table.thigh + table.shank
+    dims = replace(table, thigh=table.thigh * 1.08, shank=table.shank * 1.08,
+                   spine=table.spine - 0.08 * leg)
+    subject = BodyModel(dims)
+    surface = np.flatnonzero(subject.surface_mask)
+
+    def hull(params: np.ndarray) -> np.ndarray:
+        cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
+        return ((cells + 0.5) * 0.02).astype(np.float32)
+
+    def table_legs(voxels: np.ndarray, voxel_size: float, rng: Any, **_: Any) -> Initialisation:
+        params = spread_arms_params((0.0, 0.0, 0.0), 0.5, dims=table)
+        return Initialisation(BodyModel(table), params, 0.01, measure_hull(voxels, voxel_size))
+
+    def finds_nothing(dims: Any, shape: Any, poses: Any, *_: Any, **__: Any) -> FramesFit:
+        return FramesFit(dims, shape, list(poses), 1.0, 1.0, 1.0, {})
+
+    monkeypatch.setattr(pipeline, "initialise", table_legs)
+    monkeypatch.setitem(pipeline.REFITS, "full", finds_nothing)
+    settings = PipelineSettings(refit_after=4, refit_bend=0.5,
+                                tracker=TrackerSettings(smoothing_width=1))
+    ft = FrameTracker(settings, 0.02, n_cameras=8)
+    start = spread_arms_params((0.0, 0.0, 0.0), 0.5, dims=dims)
+    for frame in range(17):
+        p = start.copy()
+        p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)
+        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 1.2)
+        ft.push(frame, frame, hull(p))
+        if frame < 14:
+            assert ft.learnt_body is None, frame   # none, or only the full refit, taken
+    assert ft.refit_outcomes == ["kept", "taken"] and ft.legs_refit_frame == ft.refit_frame
+    body = ft.learnt_body
+    assert body is ft.model and body is not None
+    assert body.dims.thigh > table.thigh + 0.01 and body.dims.spine < table.spine - 0.02
+    monkeypatch.undo()   # the real initialisation poses the given body
+    second = FrameTracker(settings, 0.02, n_cameras=8, body=body)
+    second.push(0, 0, hull(start))
+    assert second.model is body and second.refit_mode is None and second.learnt_body is None
+
+
+def test_a_second_pass_takes_the_full_refit_s_arms_and_the_legs_refit_s_legs(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Both refits are replaced by fits that move known lengths and girths (the real ones
+    # are tested above and in test_init.py): a second pass gets the initialisation's body
+    # with the full refit's arms and the legs' refit's legs, and not the full refit's drift
+    # elsewhere (a shorter shank, a wider torso).
+    from service.skeleton import spread_arms_params
+    from workers.tracker import pipeline
+
+    def full(dims: Any, shape: Any, poses: Any, *_: Any, **__: Any) -> FramesFit:
+        moved = replace(dims, upper_arm=dims.upper_arm * 0.9, forearm=dims.forearm * 1.1,
+                        shoulder_half_width=dims.shoulder_half_width * 1.1,
+                        shank=dims.shank * 0.95, head_radius=dims.head_radius * 0.9)
+        girths = replace(shape, arm_girth=1.1, torso_girth=1.1)
+        return FramesFit(moved, girths, list(poses), 0.5, 1.0, 0.5, {})
+
+    def legs(dims: Any, shape: Any, poses: Any, *_: Any, **__: Any) -> FramesFit:
+        moved = replace(dims, thigh=dims.thigh * 1.05, shank=dims.shank * 1.1,
+                        spine=dims.spine * 0.95)
+        return FramesFit(moved, shape, list(poses), 0.5, 1.0, 0.5, {})
+
+    monkeypatch.setitem(pipeline.REFITS, "full", full)
+    monkeypatch.setitem(pipeline.REFITS, "legs", legs)
+    settings = PipelineSettings(refit_after=4, refit_bend=0.5,
+                                tracker=TrackerSettings(smoothing_width=1))
+    ft = FrameTracker(settings, 0.02, n_cameras=8)
+    start = spread_arms_params((0.0, 0.0, 0.0), 0.5)
+    initial = None
+    for frame in range(17):
+        p = start.copy()
+        p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)
+        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 1.2)
+        ft.push(frame, frame, _hull(p))
+        if initial is None:
+            initial = ft.model
+        if ft.full_refit_frame is not None and ft.legs_refit_frame is None:
+            body = ft.learnt_body   # the full refit alone: its arms, the initial rest
+            assert body is not None and ft.model is not None and initial is not None
+            assert body.dims == replace(
+                initial.dims, **{f: getattr(ft.model.dims, f) for f in
+                                 pipeline.SECOND_PASS_ARM_LENGTHS})
+            assert body.dims.shank == initial.dims.shank != ft.model.dims.shank
+            assert body.shape == replace(initial.shape, arm_girth=1.1)
+    assert ft.refit_outcomes == ["taken", "taken"] and initial is not None
+    assert ft.full_refit_frame is not None and ft.legs_refit_frame is not None
+    assert ft.full_refit_frame < ft.legs_refit_frame == ft.refit_frame
+    body, model = ft.learnt_body, ft.model
+    assert body is not None and model is not None and body is not model
+    d, i, m = body.dims, initial.dims, model.dims
+    assert (d.upper_arm, d.forearm, d.shoulder_half_width) == (m.upper_arm, m.forearm,
+                                                              m.shoulder_half_width)
+    assert d.upper_arm == pytest.approx(0.9 * i.upper_arm)
+    assert (d.thigh, d.shank, d.spine) == (m.thigh, m.shank, m.spine)
+    assert d.shank == pytest.approx(0.95 * 1.1 * i.shank)   # the legs' refit's, on the full's
+    assert d.head_radius == i.head_radius != m.head_radius
+    assert body.shape.arm_girth == model.shape.arm_girth == 1.1
+    assert body.shape.torso_girth == initial.shape.torso_girth != model.shape.torso_girth
 
 
 def test_the_legs_refit_keeps_no_frame_of_a_failed_fit() -> None:

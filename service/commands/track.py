@@ -8,10 +8,12 @@ per-stage milliseconds; frames before the initialisation and lost frames
 carry ``"lost": true``) and, at the end, ``DIR/poses.bvh``.
 
 With ``--passes 2`` the take is tracked twice. The first pass writes nothing;
-where it changed the legs' split (sparse rigs, once a knee bent a radian:
-before that the pelvis sits centimetres low) the second tracks every frame
-with the learnt body from the start, else it repeats the first. Twice the
-time; what it gains is measured in docs/tracker.md ("Two passes").
+where its shape refits were taken the second tracks every frame from the start
+with what they learnt, else it repeats the first: the legs' split (once a knee
+bent a radian; before that the pelvis sits centimetres low) and, on rigs of 6
+or more cameras, the full refit's arms (the elbow along a straight arm and the
+shoulder joint, which no spread-arms frame shows). Twice the time; what it
+gains, and costs, is measured in docs/tracker.md ("Two passes", "Session 18").
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--limits", choices=("anatomical", "athletic"), default="anatomical",
                         help="joint limits: clinical ranges (default) or athletic (dance, sport)")
     parser.add_argument("--passes", type=int, choices=(1, 2), default=1,
-                        help="2: track once to learn the legs' split, then again with it (1)")
+                        help="2: track once to learn the body (the legs' split, the arms), "
+                             "then again with it (1)")
     parser.add_argument("--rrd", metavar="FILE", default=None,
                         help="also record the hull, skeleton and cost to a Rerun .rrd file")
     parser.set_defaults(func=run)

@@ -94,6 +94,19 @@ LEG_REFIT_COST_RATIO = 1.5
 #: What each ``FrameTracker.refit_mode`` refits, in words (for logs and summaries).
 REFIT_NAMES: dict[str, str] = {"full": "shape", "legs": "legs' split"}
 
+#: What a second pass takes from a dense rig's full refit (:attr:`FrameTracker.learnt_body`):
+#: the arms' lengths, which the arm split searched on bent elbows and the free fit then
+#: moved with the shoulder joints, and the arms' girth factor. The rest of the full
+#: refit's free fit is not handed on: fitted to a few bent frames it drifts where the
+#: frames show little (CMU 02_01: the shanks 10 mm shorter, against the truth), and the
+#: spread-arms frames tracked with it lost more than they gained (docs/tracker.md,
+#: "Session 18").
+SECOND_PASS_ARM_LENGTHS: tuple[str, ...] = ("upper_arm", "forearm", "hand",
+                                            "shoulder_half_width", "shoulder_drop")
+SECOND_PASS_ARM_GIRTHS: tuple[str, ...] = ("arm_girth",)
+#: What a second pass takes from a taken legs' refit: the lengths it searches.
+SECOND_PASS_LEG_LENGTHS: tuple[str, ...] = ("thigh", "shank", "spine")
+
 #: A shape refit that changes no segment length by this fraction is not taken up (a new
 #: model restarts the tracker's samplers for nothing).
 REFIT_MIN_CHANGE = 0.02
@@ -374,6 +387,12 @@ class FrameTracker:
         self.refit: FramesFit | None = None
         self.refit_seconds = 0.0
         self.refit_frame: int | None = None
+        #: The frames a full and a legs' refit were taken up at (None until one was;
+        #: :attr:`refit_frame` is the later).
+        self.full_refit_frame: int | None = None
+        self.legs_refit_frame: int | None = None
+        # The initialisation's model, before any refit was taken up (for learnt_body).
+        self._initial_model: BodyModel | None = None
         # Stored frames, name -> (elbow bend, voxels, params); "init" has bend 0.
         self._refit_store: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
         self._tracked_since_init = 0
@@ -684,17 +703,30 @@ class FrameTracker:
 
     @property
     def learnt_body(self) -> BodyModel | None:
-        """The body the legs' refit replaced the initialisation's with, for a second pass.
+        """The body the taken refits learnt, for a second pass from the take's start.
 
-        None when no legs' refit was taken up (a second pass would repeat this one), when
-        a known ``body`` was given, and after the full refit of a dense rig: its body,
-        fitted to bent frames, tracks the frames before it no better than the spread-arms
-        frame's did (measured, docs/tracker.md "Two passes"), while the legs' split it
-        corrects holds the pelvis centimetres low in every frame before it.
+        None when no refit was taken up (a second pass would repeat this one) and when a
+        known ``body`` was given. After a legs' refit alone (sparse rigs; or a dense rig
+        whose full refit was kept) the tracker's model: the legs' split it corrects holds
+        the pelvis centimetres low in every frame before it. After a dense rig's full
+        refit, the initialisation's model with the refit's arms
+        (:data:`SECOND_PASS_ARM_LENGTHS`, :data:`SECOND_PASS_ARM_GIRTHS`) and, when a
+        legs' refit was taken too, its legs (:data:`SECOND_PASS_LEG_LENGTHS`); the
+        rest of the full refit is not handed on (docs/tracker.md, "Two passes" and
+        "Session 18").
         """
-        if self.refit_mode != "legs" or self.refit_frame is None:
+        model = self.model
+        if model is None or (self.legs_refit_frame is None and self.full_refit_frame is None):
             return None
-        return self.model
+        if self.full_refit_frame is None or self._initial_model is None:
+            return model
+        initial = self._initial_model
+        lengths = SECOND_PASS_ARM_LENGTHS + (
+            SECOND_PASS_LEG_LENGTHS if self.legs_refit_frame is not None else ())
+        dims = replace(initial.dims, **{f: getattr(model.dims, f) for f in lengths})
+        shape = replace(initial.shape,
+                        **{f: getattr(model.shape, f) for f in SECOND_PASS_ARM_GIRTHS})
+        return initial.with_shape(dims, shape)
 
     def _take_up(self, fit: FramesFit, model: BodyModel, frame: int) -> None:
         old = self.tracker
@@ -709,6 +741,12 @@ class FrameTracker:
         self.initialisation = replace(self.initialisation, model=model)
         self.refit = fit
         self.refit_frame = frame
+        if self._initial_model is None:
+            self._initial_model = old.model
+        if self.refit_kind == "legs":
+            self.legs_refit_frame = frame
+        else:
+            self.full_refit_frame = frame
 
     def _start_background(self, voxels: np.ndarray, colours: np.ndarray | None) -> None:
         if self._job is not None:
