@@ -320,8 +320,14 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     assert legs.refit_attempts == 1 and legs.refit is None and legs.model is not None
     assert legs.refit_status == "waiting" and legs._leg_refit_needed > 1.0
     assert legs.model.dims == four.model.dims
-    # Nothing for a second pass: the legs were kept, the dense rig's full refit is not one.
-    assert ft.learnt_body is None and legs.learnt_body is None and four.learnt_body is None
+    # Nothing for a second pass from the 4-camera rigs (the legs kept, no refit); the dense
+    # rig's taken full refit hands on its arms, on the initialisation's legs and torso.
+    assert legs.learnt_body is None and four.learnt_body is None
+    body, initial = ft.learnt_body, ft._initial_model
+    assert body is not None and initial is not None and body is not ft.model
+    assert body.dims.upper_arm == ft.model.dims.upper_arm != initial.dims.upper_arm
+    assert (body.dims.thigh, body.dims.shank, body.dims.spine) == (
+        initial.dims.thigh, initial.dims.shank, initial.dims.spine)
     with pytest.raises(ValueError, match="refit_joints"):
         PipelineSettings(refit_joints=("l_wrist",))
     with pytest.raises(ValueError, match="refit_joints"):
