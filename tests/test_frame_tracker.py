@@ -52,15 +52,25 @@ def test_no_spread_pose_callback_once_frames_lost_delayed_and_flushed() -> None:
     assert record["lost"] is True and record["published_ns"] == 7 and record["cost"] is None
 
 
-def _hull(params: np.ndarray, voxel: float = 0.02) -> np.ndarray:
-    """Surface voxels of the default model's own surface at ``params`` (world metres)."""
+def _hull(params: np.ndarray, voxel: float = 0.02, model: Any = None) -> np.ndarray:
+    """Surface voxels of ``model``'s own surface (the default model's when None) at
+    ``params`` (world metres)."""
     from workers.tracker.model import BodyModel
 
-    model = BodyModel()
+    model = BodyModel() if model is None else model
     points = model.skin(params, np.flatnonzero(model.surface_mask))
     cells = np.unique(np.floor(points / voxel).astype(np.int64), axis=0)
     return ((cells + 0.5) * voxel).astype(np.float32)
 
+
+
+def _bending(start: np.ndarray, frame: int) -> np.ndarray:
+    """``start`` (24,) with the elbows bending 0.25 rad a frame from frame 2 (to 1 rad) and
+    the knees 0.2 rad a frame from frame 8 (to 1.2): the refits' frames come in turn."""
+    p = start.copy()
+    p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)
+    p[22] = p[23] = min(0.2 * max(frame - 7, 0), 1.2)
+    return p
 
 def test_background_initialisation_passes_frames_on_untracked_then_tracks() -> None:
     from service.skeleton import spread_arms_params
@@ -278,12 +288,6 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     from workers.tracker.model import BodyModel
 
     subject = BodyModel()
-    surface = np.flatnonzero(subject.surface_mask)
-
-    def hull(params: np.ndarray) -> np.ndarray:
-        cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
-        return ((cells + 0.5) * 0.02).astype(np.float32)
-
     # The default refit_joints: both elbows and both knees.
     settings = PipelineSettings(refit_after=4, refit_bend=0.5,
                                 tracker=TrackerSettings(smoothing_width=1))
@@ -298,11 +302,9 @@ def test_shape_refit_waits_for_every_hinge_of_refit_joints() -> None:
     assert ft.refit_status == "waiting" and four.refit_status == "off"
     start = spread_arms_params((0.0, 0.0, 0.0), 0.5)
     for frame in range(17):
-        p = start.copy()
-        p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)       # elbows bend from frame 2
-        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 1.2)        # knees from frame 8
+        hull = _hull(_bending(start, frame), model=subject)
         for tracker in (ft, four, legs):
-            tracker.push(frame, frame, hull(p))
+            tracker.push(frame, frame, hull)
         if frame < 10:
             # Frame 9 is the first with the knees at 0.4 rad < refit_bend: still waiting.
             assert ft.refit is None, frame
@@ -383,11 +385,6 @@ def test_a_dense_rig_hands_on_the_body_of_a_taken_legs_refit(
     dims = replace(table, thigh=table.thigh * 1.08, shank=table.shank * 1.08,
                    spine=table.spine - 0.08 * leg)
     subject = BodyModel(dims)
-    surface = np.flatnonzero(subject.surface_mask)
-
-    def hull(params: np.ndarray) -> np.ndarray:
-        cells = np.unique(np.floor(subject.skin(params, surface) / 0.02).astype(np.int64), axis=0)
-        return ((cells + 0.5) * 0.02).astype(np.float32)
 
     def table_legs(voxels: np.ndarray, voxel_size: float, rng: Any, **_: Any) -> Initialisation:
         params = spread_arms_params((0.0, 0.0, 0.0), 0.5, dims=table)
@@ -403,10 +400,7 @@ def test_a_dense_rig_hands_on_the_body_of_a_taken_legs_refit(
     ft = FrameTracker(settings, 0.02, n_cameras=8)
     start = spread_arms_params((0.0, 0.0, 0.0), 0.5, dims=dims)
     for frame in range(17):
-        p = start.copy()
-        p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)
-        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 1.2)
-        ft.push(frame, frame, hull(p))
+        ft.push(frame, frame, _hull(_bending(start, frame), model=subject))
         if frame < 14:
             assert ft.learnt_body is None, frame   # none, or only the full refit, taken
     assert ft.refit_outcomes == ["kept", "taken"] and ft.legs_refit_frame == ft.refit_frame
@@ -415,7 +409,7 @@ def test_a_dense_rig_hands_on_the_body_of_a_taken_legs_refit(
     assert body.dims.thigh > table.thigh + 0.01 and body.dims.spine < table.spine - 0.02
     monkeypatch.undo()   # the real initialisation poses the given body
     second = FrameTracker(settings, 0.02, n_cameras=8, body=body)
-    second.push(0, 0, hull(start))
+    second.push(0, 0, _hull(start, model=subject))
     assert second.model is body and second.refit_mode is None and second.learnt_body is None
 
 
@@ -427,6 +421,7 @@ def test_a_second_pass_takes_the_full_refit_s_arms_and_the_legs_refit_s_legs(
     # elsewhere (a shorter shank, a wider torso).
     from service.skeleton import spread_arms_params
     from workers.tracker import pipeline
+    from workers.tracker.model import BodyModel
 
     def full(dims: Any, shape: Any, poses: Any, *_: Any, **__: Any) -> FramesFit:
         moved = replace(dims, upper_arm=dims.upper_arm * 0.9, forearm=dims.forearm * 1.1,
@@ -446,12 +441,10 @@ def test_a_second_pass_takes_the_full_refit_s_arms_and_the_legs_refit_s_legs(
                                 tracker=TrackerSettings(smoothing_width=1))
     ft = FrameTracker(settings, 0.02, n_cameras=8)
     start = spread_arms_params((0.0, 0.0, 0.0), 0.5)
+    subject = BodyModel()
     initial = None
     for frame in range(17):
-        p = start.copy()
-        p[20] = p[21] = min(0.25 * max(frame - 1, 0), 1.0)
-        p[22] = p[23] = min(0.2 * max(frame - 7, 0), 1.2)
-        ft.push(frame, frame, _hull(p))
+        ft.push(frame, frame, _hull(_bending(start, frame), model=subject))
         if initial is None:
             initial = ft.model
         if ft.full_refit_frame is not None and ft.legs_refit_frame is None:

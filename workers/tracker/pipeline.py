@@ -718,9 +718,10 @@ class FrameTracker:
         model = self.model
         if model is None or (self.legs_refit_frame is None and self.full_refit_frame is None):
             return None
-        if self.full_refit_frame is None or self._initial_model is None:
+        if self.full_refit_frame is None:
             return model
         initial = self._initial_model
+        assert initial is not None   # kept by the first take-up
         lengths = SECOND_PASS_ARM_LENGTHS + (
             SECOND_PASS_LEG_LENGTHS if self.legs_refit_frame is not None else ())
         dims = replace(initial.dims, **{f: getattr(model.dims, f) for f in lengths})
