@@ -33,6 +33,9 @@ MISSING = ("complete", "drop")
 #: The joint-limit presets of ``workers.tracker.limits.PRESETS`` (not imported: the config
 #: loader stays free of the numerical stack; a test keeps the two equal).
 JOINT_LIMITS = ("anatomical", "athletic")
+#: The output filter's weightings (``workers.tracker.tracker.SMOOTHING_KERNELS``, kept
+#: equal by a test as above).
+SMOOTHING_KERNELS = ("mean", "binomial")
 ROLES = ("grabber", "segmentation", "reconstruction", "tracker", "output")
 
 
@@ -110,7 +113,9 @@ class TrackerConfig:
     ``smoothing`` is the width of the output's centred moving average with ``replay --pace
     fast`` (as ``track``); ``live_smoothing`` its width live (cameras, ``--pace realtime``),
     where a width w holds every pose (w - 1) / 2 frames: 1 (off) by default, so that the
-    published pose is not 67 ms (two frames at 30 fps) late. ``shape_refit`` lets the
+    published pose is not 67 ms (two frames at 30 fps) late; ``smoothing_kernel`` the
+    average's weights in both ("mean", equal, the paper's, or "binomial", 1 4 6 4 1 at
+    width 5: docs/tracker.md, "Session 19"). ``shape_refit`` lets the
     tracker refit the body's lengths from bent frames (with 6 cameras or more the whole
     shape, with fewer the legs' split once a knee bends ``leg_refit_bend`` radians;
     docs/initialisation.md 3b and 3e); ``leg_refit_bend`` 0 turns the legs' one off.
@@ -125,6 +130,7 @@ class TrackerConfig:
     colour: bool = True
     smoothing: int = 5
     live_smoothing: int = 1
+    smoothing_kernel: str = "mean"
     seed: int = 0
     init_frames: int = 60
     reinit_after: int = 5
@@ -417,6 +423,7 @@ def parse_config(data: Mapping[str, Any], source: str, base: Path,
         sampling=t.choice("sampling", ("stochastic", "deterministic"), "stochastic"),
         colour=t.get("colour", bool, True), smoothing=t.positive("smoothing", int, 5),
         live_smoothing=t.positive("live_smoothing", int, 1),
+        smoothing_kernel=t.choice("smoothing_kernel", SMOOTHING_KERNELS, "mean"),
         seed=t.get("seed", int, 0), init_frames=t.positive("init_frames", int, 60),
         reinit_after=t.positive("reinit_after", int, 5),
         limits=t.choice("limits", JOINT_LIMITS, "anatomical"),

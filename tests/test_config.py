@@ -90,6 +90,8 @@ def _first_camera_keys(path: Path, upto: int) -> set[str]:
     ('[sync]\nmissing = "wait"', "[sync].missing", "not one of complete, drop"),
     ("[tracker]\nsmoothing = 4", "[tracker].smoothing", "must be odd"),
     ('[tracker]\nlimits = "yoga"', "[tracker].limits", "not one of anatomical, athletic"),
+    ('[tracker]\nsmoothing_kernel = "median"', "[tracker].smoothing_kernel",
+     "not one of mean, binomial"),
     ("[tracker]\nleg_refit_bend = -0.5", "[tracker].leg_refit_bend", "must be >= 0"),
     ("[tracker]\nleg_refit_bend = 4.0", "[tracker].leg_refit_bend", "must be <= pi"),
     ("[tracker]\narm_cluster_trigger = -0.1", "[tracker].arm_cluster_trigger", "must be >= 0"),
@@ -121,6 +123,17 @@ def test_joint_limit_presets_reach_the_tracker() -> None:
     athletic = _parse('[tracker]\nlimits = "athletic"')
     assert pipeline_settings(athletic).tracker.limits == JointLimits.athletic()
     assert pipeline_settings(_parse("")).tracker.limits == JointLimits()
+
+
+def test_smoothing_kernels_reach_the_tracker() -> None:
+    from service.config import SMOOTHING_KERNELS
+    from workers.tracker.process import pipeline_settings
+    from workers.tracker.tracker import SMOOTHING_KERNELS as TRACKER_KERNELS
+
+    assert SMOOTHING_KERNELS == TRACKER_KERNELS
+    assert pipeline_settings(_parse("")).tracker.smoothing_kernel == "mean"
+    binomial = _parse('[tracker]\nsmoothing_kernel = "binomial"')
+    assert pipeline_settings(binomial).tracker.smoothing_kernel == "binomial"
 
 
 def test_shape_refit_settings_reach_the_tracker() -> None:

@@ -129,6 +129,23 @@ def test_track_cli_two_passes(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     with pytest.raises(SystemExit) as exc:
         main(["track", str(take), "--out", str(two), "--passes", "3"])
     assert exc.value.code == 2
+    # --smooth-kernel reaches the filter: the binomial output is the offline binomial
+    # average of the unfiltered poses (the tracker itself runs on unfiltered states).
+    raw, binomial = tmp_path / "raw", tmp_path / "binomial"
+    assert main(["track", str(take), "--out", str(raw), "--resolution", "96",
+                 "--smooth", "1"]) == 0
+    assert main(["track", str(take), "--out", str(binomial), "--resolution", "96",
+                 "--smooth-kernel", "binomial"]) == 0
+    from workers.tracker.tracker import FrameResult, smooth_trajectory
+
+    unfiltered = [FrameResult(r["frame"], np.array(r["params"]), 0.0, 1.0, 1, False, 0.0)
+                  for r in read_poses(raw / "poses.jsonl")]
+    want = smooth_trajectory(unfiltered, 5, "binomial")
+    got = read_poses(binomial / "poses.jsonl")
+    np.testing.assert_allclose([r["params"] for r in got], [w.params for w in want],
+                               atol=1e-5)
+    assert not np.allclose([r["params"] for r in got], [r["params"] for r in first],
+                           atol=1e-5)
 
 
 def test_refit_summary_says_what_the_refits_came_to() -> None:

@@ -46,6 +46,7 @@ from workers.tracker.tracker import (
     reach_with_extreme,
     rotation_step,
     smooth_trajectory,
+    smoothing_weights,
     spin_gains,
     swivel_limb,
     turn_body,
@@ -443,6 +444,45 @@ def test_streaming_smoother_equals_the_offline_filter() -> None:
     assert TrajectorySmoother(1).push(results[1])[0].params[0] == 1.0
 
 
+def test_binomial_smoother_weights_frames_by_their_offset() -> None:
+    values = [0.0, 1.0, 5.0, 2.0, 7.0, 3.0, 3.0, 9.0]
+    results = [_result(i, v, lost=(i == 4)) for i, v in enumerate(values)]
+    weights = smoothing_weights(5, "binomial")
+    np.testing.assert_array_equal(weights, [1.0, 4.0, 6.0, 4.0, 1.0])
+    np.testing.assert_array_equal(smoothing_weights(3, "mean"), [1.0, 1.0, 1.0])
+    smoother = TrajectorySmoother(5, "binomial")
+    streamed = [o for r in results for o in smoother.push(r)] + smoother.flush()
+    offline = smooth_trajectory(results, 5, "binomial")
+    for a, b in zip(streamed, offline, strict=True):
+        np.testing.assert_array_equal(a.params, b.params)
+    # The slow reference: each tracked frame's neighbours up to two away, cut at the ends,
+    # lost frames left out, each with the weight of its offset, normalised.
+    for i, r in enumerate(offline):
+        if i == 4:
+            assert r.params[0] == 7.0         # the lost frame passes through
+            continue
+        near = [j for j in range(max(0, i - 2), min(len(values), i + 3)) if j != 4]
+        w = np.array([weights[j - i + 2] for j in near])
+        np.testing.assert_allclose(r.params[:3], w @ np.array([values[j] for j in near])
+                                   / w.sum())
+    # Frame 0 (cut at the start): (6 * 0 + 4 * 1 + 1 * 5) / 11.
+    assert offline[0].params[0] == pytest.approx(9.0 / 11.0)
+    # A constant velocity is kept by either kernel; a one-frame spike of 1 keeps 6/16 of
+    # itself with binomial weights and 1/5 with the plain mean.
+    ramp = [_result(i, 0.1 * i) for i in range(9)]
+    spike = [_result(i, float(i == 4)) for i in range(9)]
+    for kernel, kept in (("binomial", 6.0 / 16.0), ("mean", 0.2)):
+        for r in smooth_trajectory(ramp, 5, kernel)[2:-2]:
+            np.testing.assert_allclose(r.params[:3], 0.1 * r.frame, atol=1e-12)
+        assert smooth_trajectory(spike, 5, kernel)[4].params[0] == pytest.approx(kept)
+    with pytest.raises(ValueError, match="kernel"):
+        TrajectorySmoother(5, "gaussian")
+    with pytest.raises(ValueError, match="width"):
+        smoothing_weights(4, "binomial")
+    with pytest.raises(ValueError, match="smoothing_kernel"):
+        TrackerSettings(smoothing_kernel="median")
+
+
 def test_nearest_rotation_vector_keeps_the_rotation_and_takes_the_closest_chart() -> None:
     rng = np.random.default_rng(0)
     for _ in range(50):
@@ -496,12 +536,15 @@ def _extrapolate_reference(cur: np.ndarray, prev: np.ndarray, g: np.ndarray) -> 
     return out
 
 
-def _mean_pose_reference(p: np.ndarray, centre: int) -> np.ndarray:
-    out = p.mean(axis=0)
+def _mean_pose_reference(p: np.ndarray, centre: int,
+                         weights: np.ndarray | None = None) -> np.ndarray:
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    out = w @ p
     for part in ROTATION_SLICES:
         anchor = sk.rotation_matrix(p[centre, part])
-        delta = np.mean([sk.axis_angle(anchor.T @ sk.rotation_matrix(q[part])) for q in p],
-                        axis=0)
+        delta = w @ np.array([sk.axis_angle(anchor.T @ sk.rotation_matrix(q[part]))
+                              for q in p])
         out[part] = _nearest_chart_reference(
             sk.axis_angle(anchor @ sk.rotation_matrix(delta)), p[centre, part])
     return out
@@ -542,6 +585,9 @@ def test_rotation_kernels_match_the_plain_numpy_reference() -> None:
         centre = int(rng.integers(-5, 5))
         np.testing.assert_allclose(mean_pose(window, centre),
                                    _mean_pose_reference(window, centre), atol=1e-9)
+        weights = rng.uniform(0.1, 6.0, 5)
+        np.testing.assert_allclose(mean_pose(window, centre, weights),
+                                   _mean_pose_reference(window, centre, weights), atol=1e-9)
     # The log map's branches, directly: a half turn (the axis from R + I), next to one,
     # nothing, next to nothing. Next to a half turn the log map is ill-conditioned in any
     # implementation (sin theta ~ 1e-5 from an angle known to 1e-11: both are 2e-6 off the
@@ -556,6 +602,9 @@ def test_rotation_kernels_match_the_plain_numpy_reference() -> None:
         extrapolate_pose(np.zeros(24), np.zeros(23), np.zeros(24))
     with pytest.raises(ValueError, match="shape"):
         rotation_step(np.zeros(3), np.zeros((3, 1)))
+    for bad in ([1.0, 1.0], [1.0, 0.0, 1.0], [1.0, np.nan, 1.0]):
+        with pytest.raises(ValueError, match="weights"):
+            mean_pose(np.zeros((3, 24)), 1, bad)
 
 
 def test_mean_pose_averages_rotations_as_rotations() -> None:

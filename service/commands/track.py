@@ -22,6 +22,7 @@ import argparse
 from typing import Any
 
 from service.commands.common import parse_frames
+from service.config import SMOOTHING_KERNELS
 
 
 def register(subparsers: Any) -> None:
@@ -43,6 +44,10 @@ def register(subparsers: Any) -> None:
                         help="voxels along the volume's longest axis (128)")
     parser.add_argument("--smooth", type=int, default=5, metavar="W",
                         help="width of the output's moving average (odd; 1: off; default 5)")
+    parser.add_argument("--smooth-kernel", choices=SMOOTHING_KERNELS, default="mean",
+                        help="the average's weights: mean (equal, the paper's; default) or "
+                             "binomial (1 4 6 4 1 at width 5: half the lag, more of a bad "
+                             "frame let through)")
     parser.add_argument("--limits", choices=("anatomical", "athletic"), default="anatomical",
                         help="joint limits: clinical ranges (default) or athletic (dance, sport)")
     parser.add_argument("--passes", type=int, choices=(1, 2), default=1,
@@ -82,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
     settings = PipelineSettings(
         resolution=args.resolution, colour=not args.no_color, seed=args.seed,
         tracker=TrackerSettings(optimizer=args.optimizer, sampling=args.sampling,
-                                smoothing_width=args.smooth, limits=limits_preset(args.limits)))
+                                smoothing_width=args.smooth, smoothing_kernel=args.smooth_kernel,
+                                limits=limits_preset(args.limits)))
     body = None
     if args.passes == 2:
         try:

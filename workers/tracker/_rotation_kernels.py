@@ -108,17 +108,21 @@ def extrapolate(current: np.ndarray, previous: np.ndarray, gains: np.ndarray,
 
 
 @njit(cache=True)
-def mean_rotations(poses: np.ndarray, centre: int, starts: np.ndarray,
+def mean_rotations(poses: np.ndarray, centre: int, starts: np.ndarray, weights: np.ndarray,
                    out: np.ndarray) -> None:
-    """The mean (24,) of ``poses`` (K, 24) into ``out``: numbers averaged, each rotation of
-    ``starts`` as ``R_c exp(mean_i log(R_c^T R_i))`` about pose ``centre``'s, in the chart
-    nearest the centre's vector."""
+    """The weighted mean (24,) of ``poses`` (K, 24) into ``out``, ``weights`` (K,) positive
+    (not normalised: weights of 1 divide by K, as the plain mean does): numbers averaged,
+    each rotation of ``starts`` as ``R_c exp(sum_i w_i log(R_c^T R_i) / sum_i w_i)`` about
+    pose ``centre``'s, in the chart nearest the centre's vector."""
     k = poses.shape[0]
+    weight_sum = 0.0
+    for j in range(k):
+        weight_sum += weights[j]
     for i in range(poses.shape[1]):
         total = 0.0
         for j in range(k):
-            total += poses[j, i]
-        out[i] = total / k
+            total += weights[j] * poses[j, i]
+        out[i] = total / weight_sum
     anchor = np.empty((3, 3))
     anchor_t = np.empty((3, 3))
     r_i = np.empty((3, 3))
@@ -136,8 +140,8 @@ def mean_rotations(poses: np.ndarray, centre: int, starts: np.ndarray,
             _matmul3(anchor_t, r_i, prod)
             log_map(prod, log)
             for i in range(3):
-                delta[i] += log[i]
-        rodrigues(delta[0] / k, delta[1] / k, delta[2] / k, r_i)
+                delta[i] += weights[j] * log[i]
+        rodrigues(delta[0] / weight_sum, delta[1] / weight_sum, delta[2] / weight_sum, r_i)
         _matmul3(anchor, r_i, prod)
         log_map(prod, mean)
         nearest_chart(mean, c, out[s:s + 3])

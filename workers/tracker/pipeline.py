@@ -364,7 +364,8 @@ class FrameTracker:
         self.untracked_init = 0
         #: Seconds the background initialisation attempts took, in order.
         self.init_seconds: list[float] = []
-        self._smoother = TrajectorySmoother(settings.tracker.smoothing_width)
+        self._smoother = TrajectorySmoother(settings.tracker.smoothing_width,
+                                            settings.tracker.smoothing_kernel)
         self._pending: dict[int, tuple[dict[str, float], int, np.ndarray,
                                        np.ndarray | None, dict[str, Any], bool,
                                        BodyDimensions | None]] = {}

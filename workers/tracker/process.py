@@ -151,7 +151,8 @@ def pipeline_settings(config: ServiceConfig) -> PipelineSettings:
         leg_refit_bend=t.leg_refit_bend,
         tracker=TrackerSettings(optimizer=t.optimizer, sampling=t.sampling,
                                 smoothing_width=t.live_smoothing if config.live
-                                else t.smoothing, limits=limits_preset(t.limits),
+                                else t.smoothing, smoothing_kernel=t.smoothing_kernel,
+                                limits=limits_preset(t.limits),
                                 arm_search_cluster_fraction=t.arm_cluster_trigger or None))
 
 

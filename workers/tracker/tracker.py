@@ -80,10 +80,14 @@ when the spread-arms pose is detected again.
 
 Smoothing
 ---------
-The output trajectory is filtered by a centred moving average of
+The output trajectory is filtered by a centred weighted moving average of
 ``smoothing_width`` frames (default 5, the paper's "5-wide averaging filter";
-1 disables it), component-wise on the parameter vector, over the tracked
-(not lost) frames of the window, truncated at the ends of the take. In live
+1 disables it) over the tracked (not lost) frames of the window, truncated at
+the ends of the take: numbers averaged as numbers, rotations as rotations
+(:func:`mean_pose`). ``smoothing_kernel`` "mean" (the default, the paper's plain
+average) weights the frames equally, "binomial" by the binomial coefficients
+(1 4 6 4 1 at width 5), which lag a fast limb by half as much but let more of a
+single bad frame through (docs/tracker.md, "Session 19"). In live
 mode a centred window of width w delays every output by (w - 1) / 2 frames:
 two frames for the default (67 ms at 30 fps). The tracker's own state (the
 prediction) uses the unsmoothed estimates.
@@ -230,6 +234,14 @@ class TrackerSettings:
         "Session 12").
     smoothing_width : int
         Odd width of the output's moving average (1: off).
+    smoothing_kernel : str
+        The average's weights by offset from the frame smoothed
+        (:func:`smoothing_weights`): "mean" (equal, the paper's "simple 5-wide
+        averaging filter"; the default) or "binomial" (1 4 6 4 1 at width 5). On the
+        true trajectories of the benchmark's clips the plain mean moves the joints
+        by 3-4 mm (up to 59), the binomial weights by half that; on tracked ones
+        the binomial weights gave 0.0-0.6 mm lower means and mostly higher maxima
+        (docs/tracker.md, "Session 19").
     limb_retry : bool
         Per-limb failure check and re-search (:func:`limb_alternatives`): after
         the stages, every arm and leg whose cost on a fixed check sample exceeds
@@ -464,6 +476,7 @@ class TrackerSettings:
     check_quota: int = 6
     recovery_headings: int = 8
     smoothing_width: int = 5
+    smoothing_kernel: str = "mean"
     limb_retry: bool = False
     retry_ratio: float = 1.5
     retry_min_cost: float = 0.015
@@ -529,6 +542,9 @@ class TrackerSettings:
         if self.smoothing_width < 1 or self.smoothing_width % 2 == 0:
             raise ValueError(f"smoothing_width must be a positive odd number, "
                              f"got {self.smoothing_width}")
+        if self.smoothing_kernel not in SMOOTHING_KERNELS:
+            raise ValueError(f"smoothing_kernel must be one of {', '.join(SMOOTHING_KERNELS)}, "
+                             f"got {self.smoothing_kernel!r}")
         if not 0.0 <= self.prediction_damping <= 1.0:
             raise ValueError("prediction_damping must lie in [0, 1]")
         if self.leg_prediction_damping is not None and not (
@@ -1343,13 +1359,14 @@ def nearest_rotation_vector(rvec: Any, reference: Any) -> F64:
     return _vector_pair(_rotation_kernels.nearest_chart, rvec, reference, "rvec and reference")
 
 
-def mean_pose(poses: Any, centre: int) -> F64:
-    """The mean (24,) of K parameter vectors, with rotations averaged as rotations.
+def mean_pose(poses: Any, centre: int, weights: Any = None) -> F64:
+    """The (weighted) mean (24,) of K parameter vectors, with rotations averaged as rotations.
 
     Translations, hinges and the neck's two angles are averaged as numbers. Each
     axis-angle rotation (:data:`ROTATION_SLICES`) is averaged about the centre pose's
-    rotation ``R_c``: ``R_c exp(mean_i log(R_c^T R_i))`` (one step of the Karcher mean),
-    then expressed in the chart nearest the centre's vector. Why: near a half turn (an arm
+    rotation ``R_c``: ``R_c exp(sum_i w_i log(R_c^T R_i))`` with the weights normalised
+    (one step of the weighted Karcher mean), then expressed in the chart nearest the
+    centre's vector. Why: near a half turn (an arm
     raised over the head) the fit's vectors of neighbouring frames can lie far apart
     while their rotations (and the joints) do not -- the straight arm's twist is not seen,
     and a vector leaves the [0, pi] ball -- and the numbers' mean is then a rotation none
@@ -1363,6 +1380,8 @@ def mean_pose(poses: Any, centre: int) -> F64:
         Radians and metres (DESIGN section 3.3 order).
     centre : int
         Index of the pose whose rotations anchor the average (the frame being smoothed).
+    weights : array_like, shape (K,), optional
+        Positive weights of the poses (normalised here); equal when omitted.
 
     Returns
     -------
@@ -1374,9 +1393,16 @@ def mean_pose(poses: Any, centre: int) -> F64:
                          f"got {p.shape}")
     if not -len(p) <= centre < len(p):
         raise ValueError(f"centre {centre} is not an index of {len(p)} poses")
+    if weights is None:
+        w = np.ones(len(p))
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (len(p),) or not np.all(np.isfinite(w)) or not np.all(w > 0.0):
+            raise ValueError(f"weights must be {len(p)} positive finite numbers (one per "
+                             f"pose), got {np.asarray(weights).tolist()!r}")
     out = np.empty(sk.N_PARAMS)
     _rotation_kernels.mean_rotations(np.ascontiguousarray(p), centre % len(p), ROTATION_STARTS,
-                                     out)
+                                     np.ascontiguousarray(w), out)
     return out
 
 
@@ -2387,18 +2413,50 @@ class Tracker:
         return FrameResult(frame, self.current.copy(), float("inf"), 0.0, iterations, True, ms)
 
 
+#: The output filter's weightings (:func:`smoothing_weights`).
+SMOOTHING_KERNELS: tuple[str, ...] = ("mean", "binomial")
+
+
+def smoothing_weights(width: int, kernel: str = "mean") -> F64:
+    """The output filter's weights (width,) by offset from the frame smoothed.
+
+    Parameters
+    ----------
+    width : int
+        Odd number of frames.
+    kernel : str
+        "mean": all 1; "binomial": the binomial coefficients ``C(width - 1, k)``
+        (1 4 6 4 1 at width 5: nearly a Gaussian of one frame's standard deviation,
+        against the plain mean's 1.4 frames).
+
+    Returns
+    -------
+    ndarray, shape (width,)
+        Positive and not normalised (:func:`mean_pose` normalises the weights of the
+        frames a window holds: at the take's ends and beside lost frames, fewer).
+    """
+    if width < 1 or width % 2 == 0:
+        raise ValueError(f"width must be a positive odd number, got {width}")
+    if kernel not in SMOOTHING_KERNELS:
+        raise ValueError(f"kernel must be one of {', '.join(SMOOTHING_KERNELS)}, "
+                         f"got {kernel!r}")
+    if kernel == "mean":
+        return np.ones(width)
+    return np.array([math.comb(width - 1, k) for k in range(width)], dtype=np.float64)
+
+
 class TrajectorySmoother:
-    """Centred moving average of the tracked parameters over ``width`` frames, streaming.
+    """Centred weighted moving average of the tracked parameters over ``width`` frames,
+    streaming.
 
     :meth:`push` takes frames in order and returns those whose window is
     complete ((width - 1) / 2 frames later); :meth:`flush` returns the rest
     at the end. Lost frames are passed through unchanged and left out of
-    their neighbours' averages.
+    their neighbours' averages. ``kernel``: :func:`smoothing_weights`.
     """
 
-    def __init__(self, width: int = 5) -> None:
-        if width < 1 or width % 2 == 0:
-            raise ValueError(f"width must be a positive odd number, got {width}")
+    def __init__(self, width: int = 5, kernel: str = "mean") -> None:
+        self.weights = smoothing_weights(width, kernel)
         self.width = width
         self.half = width // 2
         self._buffer: deque[FrameResult] = deque()
@@ -2417,7 +2475,10 @@ class TrajectorySmoother:
         r = items[centre]
         if r.lost or self.width == 1:
             return r
-        return _smoothed(items[max(0, centre - self.half):centre + self.half + 1], r)
+        first = max(0, centre - self.half)
+        window = items[first:centre + self.half + 1]
+        # Weights by offset from the centre: a window cut at the take's start keeps them.
+        return _smoothed(window, r, self.weights[self.half - (centre - first):])
 
     def push(self, result: FrameResult) -> list[FrameResult]:
         """Add the next frame; returns the frames now ready (smoothed), oldest first."""
@@ -2441,21 +2502,26 @@ class TrajectorySmoother:
         return out
 
 
-def smooth_trajectory(results: list[FrameResult], width: int = 5) -> list[FrameResult]:
-    """Centred ``width``-frame moving average of a whole sequence (offline).
+def smooth_trajectory(results: list[FrameResult], width: int = 5,
+                      kernel: str = "mean") -> list[FrameResult]:
+    """Centred ``width``-frame weighted moving average of a whole sequence (offline).
 
     The same frames as :class:`TrajectorySmoother` gives streaming, all at once.
     """
-    smoother = TrajectorySmoother(width)
+    smoother = TrajectorySmoother(width, kernel)
     out = [ready for result in results for ready in smoother.push(result)]
     return out + smoother.flush()
 
 
-def _smoothed(window: Sequence[FrameResult], centre: FrameResult) -> FrameResult:
-    """``centre`` with the :func:`mean_pose` of the window's tracked frames."""
-    good = [x for x in window if not x.lost]
-    return replace(centre, params=mean_pose([x.params for x in good],
-                                            next(i for i, x in enumerate(good) if x is centre)))
+def _smoothed(window: Sequence[FrameResult], centre: FrameResult, weights: F64
+              ) -> FrameResult:
+    """``centre`` with the :func:`mean_pose` of the window's tracked frames, each with
+    its weight of ``weights`` (aligned with ``window``)."""
+    good = [k for k, x in enumerate(window) if not x.lost]
+    return replace(centre, params=mean_pose([window[k].params for k in good],
+                                            next(i for i, k in enumerate(good)
+                                                 if window[k] is centre),
+                                            weights[good]))
 
 
 def joint_array(model: BodyModel, params: Any) -> F64:
@@ -2464,9 +2530,10 @@ def joint_array(model: BodyModel, params: Any) -> F64:
     return allj[[sk.ALL_JOINTS.index(n) for n in sk.DESIGN_JOINTS]]
 
 
-__all__ = ["LIMBS", "OPTIMIZERS", "ROTATION_SLICES", "FrameResult", "Limb", "Tracker",
-           "TrackerSettings", "TrajectorySmoother", "end_extent", "extrapolate_pose",
+__all__ = ["LIMBS", "OPTIMIZERS", "ROTATION_SLICES", "SMOOTHING_KERNELS", "FrameResult", "Limb",
+           "Tracker", "TrackerSettings", "TrajectorySmoother", "end_extent", "extrapolate_pose",
            "hull_target", "joint_array", "limb_alternatives", "limb_reach", "limb_voxel_count",
            "limbs_in_contact", "make_optimizer", "mean_pose", "nearest_rotation_vector",
            "proposal_count_limit", "reach_with_extreme", "rotation_step", "segment_distance",
-           "smooth_trajectory", "two_link_ik", "unexplained_voxels", "voxel_clusters"]
+           "smooth_trajectory", "smoothing_weights", "two_link_ik", "unexplained_voxels",
+           "voxel_clusters"]
