@@ -238,10 +238,10 @@ class TrackerSettings:
         The average's weights by offset from the frame smoothed
         (:func:`smoothing_weights`): "mean" (equal, the paper's "simple 5-wide
         averaging filter"; the default) or "binomial" (1 4 6 4 1 at width 5). On the
-        true trajectories of the benchmark's clips the plain mean moves the joints
-        by 3-4 mm (up to 59), the binomial weights by half that; on tracked ones
-        the binomial weights gave 0.0-0.6 mm lower means and mostly higher maxima
-        (docs/tracker.md, "Session 19").
+        true trajectories of the benchmark's takes the plain mean moves the joints
+        by 2-4 mm (up to 59), the binomial weights by half that; on tracked ones
+        the binomial weights gave lower means (8 cameras: 0.3-0.6 mm) and maxima
+        higher or lower (docs/tracker.md, "Session 19").
     limb_retry : bool
         Per-limb failure check and re-search (:func:`limb_alternatives`): after
         the stages, every arm and leg whose cost on a fixed check sample exceeds
