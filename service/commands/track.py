@@ -22,7 +22,7 @@ import argparse
 from typing import Any
 
 from service.commands.common import parse_frames
-from service.config import SMOOTHING_KERNELS
+from service.config import JOINT_LIMITS, SMOOTHING_KERNELS
 
 
 def register(subparsers: Any) -> None:
@@ -48,7 +48,7 @@ def register(subparsers: Any) -> None:
                         help="the average's weights: mean (equal, the paper's; default) or "
                              "binomial (1 4 6 4 1 at width 5: half the lag, more of a bad "
                              "frame let through)")
-    parser.add_argument("--limits", choices=("anatomical", "athletic"), default="anatomical",
+    parser.add_argument("--limits", choices=JOINT_LIMITS, default="anatomical",
                         help="joint limits: clinical ranges (default) or athletic (dance, sport)")
     parser.add_argument("--passes", type=int, choices=(1, 2), default=1,
                         help="2: track once to learn the body (the legs' split, the arms), "

@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from tools.experiments.common import MOCAP, fmt, run_take, synth
+from tools.experiments.common import MOCAP, bench_take, clip_tag, fmt, run_take
 
 MOTIONS = "da_vinci,arm_raise,arms_body,knee_bend,kick,turn,walk_circle"
 
@@ -62,10 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         for clip in filter(None, args.bvh.split(",")):
             path = MOCAP / f"{clip}.bvh"
             if path.exists():
-                # cc_* files are Reallusion CC exports of motion-capture clips.
-                source = "CMU" if clip[:1].isdigit() else "CC"
-                jobs.append((f"{source} {clip}", n, ("--bvh", str(path), "--frames",
-                                                     str(args.bvh_frames))))
+                jobs.append((clip_tag(clip), n, ("--bvh", str(path), "--frames",
+                                                 str(args.bvh_frames))))
             else:
                 print(f"(skipping {clip}: {path} not found)")
     print(f"{args.size}, {args.frames} frames per motion ({args.bvh_frames} per clip), "
@@ -74,11 +72,7 @@ def main(argv: list[str] | None = None) -> int:
           "| track ms (median) | seeds > 150 mm |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, n, synth_args in jobs:
-        tag = name.replace(" ", "_")
-        # Takes of other sizes are cached beside the 320x240 ones of earlier sessions.
-        size = "" if args.size == "320x240" else f"_{args.size}"
-        take = synth(f"bench_{tag}_{n}cam_{synth_args[-1]}{size}", *synth_args, "--cameras",
-                     str(n), "--size", args.size)
+        take = bench_take(name.replace(" ", "_"), n, synth_args, args.size)
         rows = [run_take(take, seed=seed, passes=args.passes, **overrides).summary()
                 for seed in range(args.seeds)]
         s = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}

@@ -34,6 +34,34 @@ def synth(name: str, *args: str) -> Path:
     return out
 
 
+def bench_take(tag: str, cameras: int, synth_args: tuple[str, ...],
+               size: str = "640x480") -> Path:
+    """The benchmark's take of ``tag`` (a motion, or "CMU_01_01" for a clip) in the cache.
+
+    ``synth_args`` end with the frame count (``--frames N``); the name is the one
+    ``benchmarks.py`` gives, so every experiment shares the takes it has rendered (those
+    of 320x240 carry no size: earlier sessions' names).
+    """
+    suffix = "" if size == "320x240" else f"_{size}"
+    return synth(f"bench_{tag}_{cameras}cam_{synth_args[-1]}{suffix}", *synth_args,
+                 "--cameras", str(cameras), "--size", size)
+
+
+def clip_tag(clip: str) -> str:
+    """The benchmark's name of a ``../shared/mocap`` clip: "CMU 01_01" or "CC cc_006_10"
+    (cc_* files are Reallusion CC exports of motion-capture clips)."""
+    return f"{'CMU' if clip[:1].isdigit() else 'CC'} {clip}"
+
+
+def limb_errors_mm(joints: Any, true_joints: Any) -> np.ndarray:
+    """(12,) distances in mm of the 12 limb joints (``LIMB_JOINTS``), joint-name mappings
+    of world metres, from the truth's."""
+    from service.skeleton import LIMB_JOINTS
+
+    return np.array([np.linalg.norm(np.subtract(joints[n], true_joints[n]))
+                     for n in LIMB_JOINTS]) * 1e3
+
+
 @dataclass
 class RunResult:
     """One pipeline run: per-frame joint errors (mm) of the 12 limb joints, lost frames, times."""
@@ -101,9 +129,7 @@ def run_take(take_path: Path, colour: bool = True, seed: int = 0, refine_shape: 
             continue
         params[r.frame] = r.params
         joints = model.joints(r.params)
-        t = truth[r.frame]["joints"]
-        errors.append(np.array([np.linalg.norm(np.subtract(joints[n], t[n]))
-                                for n in sk.LIMB_JOINTS]) * 1e3)
+        errors.append(limb_errors_mm(joints, truth[r.frame]["joints"]))
         if r.iterations:
             track_ms.append(out.ms["track"])
             for k, v in out.ms.items():

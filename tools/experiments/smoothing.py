@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from tools.experiments.common import MOCAP, synth
+from tools.experiments.common import MOCAP, bench_take, clip_tag, limb_errors_mm
+from tools.experiments.oracle import true_dimensions
 
 KERNELS: tuple[tuple[str, int, str], ...] = (("raw", 1, "mean"), ("mean 3", 3, "mean"),
                                              ("mean 5", 5, "mean"),
@@ -41,10 +41,7 @@ KERNELS: tuple[tuple[str, int, str], ...] = (("raw", 1, "mean"), ("mean 3", 3, "
 
 def _errors(poses: list[tuple[int, Any, Any]], truth: dict[int, Any]) -> tuple[float, float]:
     """Mean and max (mm) over the 12 limb joints of (frame, params, model) triples."""
-    from service import skeleton as sk
-
-    e = np.array([[np.linalg.norm(np.subtract(model.joints(p)[n], truth[f]["joints"][n]))
-                   for n in sk.LIMB_JOINTS] for f, p, model in poses]) * 1e3
+    e = np.array([limb_errors_mm(model.joints(p), truth[f]["joints"]) for f, p, model in poses])
     return float(e.mean()), float(e.max())
 
 
@@ -94,30 +91,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--truth-only", action="store_true",
                         help="only the filter on the true trajectories (no tracking)")
     args = parser.parse_args(argv)
-    from service import skeleton as sk
     from workers.tracker.model import BodyModel
 
-    n = str(args.cameras)
-    takes = []
-    for motion in filter(None, args.motions.split(",")):
-        takes.append(synth(f"bench_{motion}_{n}cam_120_640x480", "--motion", motion,
-                           "--frames", "120", "--cameras", n, "--size", "640x480"))
+    takes = [bench_take(motion, args.cameras, ("--motion", motion, "--frames", "120"))
+             for motion in filter(None, args.motions.split(","))]
     for clip in filter(None, args.bvh.split(",")):
         path = MOCAP / f"{clip}.bvh"
         if not path.exists():
             print(f"(skipping {clip}: {path} not found)")
             continue
-        source = "CMU" if clip[:1].isdigit() else "CC"
-        takes.append(synth(f"bench_{source}_{clip}_{n}cam_150_640x480", "--bvh", str(path),
-                           "--frames", "150", "--cameras", n, "--size", "640x480"))
+        takes.append(bench_take(clip_tag(clip).replace(" ", "_"), args.cameras,
+                                ("--bvh", str(path), "--frames", "150")))
     print("| take | poses | " + " | ".join(k for k, _, _ in KERNELS) + " |")
     print("| --- | --- |" + " --- |" * len(KERNELS))
     for take in takes:
         rows = [json.loads(line) for line in (take / "truth.jsonl").read_text().splitlines()]
         truth = {r["frame"]: r for r in rows}
-        subject = tomllib.loads((take / "take.toml").read_text())["subject"]
-        fields = sk.BodyDimensions.__dataclass_fields__
-        body = BodyModel(sk.BodyDimensions(**{k: v for k, v in subject.items() if k in fields}))
+        body = BodyModel(true_dimensions(take))
         poses = [(r["frame"], np.array(r["params"]), body) for r in rows]
         print(f"| {take.name} | truth | {_row(poses, truth)} |", flush=True)
         for seed in range(0 if args.truth_only else args.seeds):
